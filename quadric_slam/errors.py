@@ -1,0 +1,23 @@
+"""Error types shared by every layer.
+
+A user's mistake in an input file raises :class:`InputError` (the command-line
+tools turn it into exit status 2); its message names the file, the entry and
+the field, e.g. ``poses.json: views[2].camera_to_world: not a rotation``.
+"""
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad user input: names the file, the entry and the field."""
+
+    def __init__(self, file: str, entry: str | None, field: str | None, problem: str):
+        self.file = str(file)
+        self.entry = entry
+        self.field = field
+        self.problem = problem
+        where = ".".join(p for p in (entry, field) if p)
+        super().__init__(f"{self.file}: {where}: {problem}" if where else f"{self.file}: {problem}")
+
+
+class GeometryError(ValueError):
+    """A geometric configuration with no valid answer (e.g. an ellipsoid behind the camera)."""

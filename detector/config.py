@@ -1,0 +1,112 @@
+"""Configuration of Ellipse R-CNN: the architecture, its ablation switches, and training.
+
+Stored next to the weights as JSON (``ModelConfig.to_dict``), so a weights file
+always travels with the exact model that produced it.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of Ellipse R-CNN and the switches that make the paper's ablations.
+
+    Ablations (Table SOF rows) as switches of one model:
+      * Ellipse R-CNN- without R: ``refine_region=False`` (ellipse regressed from the RPN proposal's square)
+      * Ellipse R-CNN- with R:    ``refine_region=True, occlusion_head=False, attention=False``
+      * DeepParts+:               ``occlusion_head=True, attention=False`` (+ ``deepparts_patterns=45``)
+      * SENet+:                   ``occlusion_head=False, attention=True`` (attention from refined features)
+      * Ellipse R-CNN*:           ``occlusion_head=True, attention=True, concat_ellipse_features=False``
+      * Ellipse R-CNN (full):     all True
+    """
+
+    # backbone and FPN
+    backbone: str = "resnet18"  # torchvision resnet name
+    backbone_last_layer: int = 3  # use layer1..layerN (3 -> up to layer3, stride 16)
+    fpn_channels: int = 64
+    image_size: int = 128  # images are resized so that the longer side is this many pixels
+    # RPN (trained on visible boxes)
+    anchor_sizes: tuple = ((8,), (16,), (32,), (64,))
+    anchor_aspect_ratios: tuple = (0.5, 1.0, 2.0)
+    rpn_pre_nms_top_n_train: int = 600
+    rpn_post_nms_top_n_train: int = 300
+    rpn_pre_nms_top_n_test: int = 300
+    rpn_post_nms_top_n_test: int = 150
+    rpn_batch_size_per_image: int = 128
+    # box head (feature-region refinement, Sec. IV-C)
+    box_roi_size: int = 7
+    box_batch_size_per_image: int = 128
+    representation_size: int = 256
+    # ellipse stage
+    refine_region: bool = True  # R: use the refined visible box (not the proposal) as the feature region
+    zero_padding: bool = True  # zero features of the square Q outside the (refined) visible box
+    ellipse_roi_sizes: tuple = (14, 7)  # RoIAlign over Q at two sizes
+    occlusion_head: bool = True  # O: U-Net occlusion-pattern head with L_occl
+    attention: bool = True  # A: visible-part attention w_r * f_r -> f_c
+    concat_ellipse_features: bool = True  # classify on [f_c, f_e] (False: Ellipse R-CNN*)
+    deepparts_patterns: int = 0  # > 0: DeepParts+ variant with this many learned occlusion patterns
+    predict_sigma: bool = True  # uncertainty head (Laplace NLL on the offsets), beyond the paper
+    ellipse_loss_weight: float = 1.0
+    occlusion_loss_weight: float = 1.0
+    # inference
+    score_thresh: float = 0.05
+    nms_thresh: float = 0.5
+    detections_per_img: int = 50
+    num_classes: int = 2  # background + object
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: (list(map(list, v)) if k == "anchor_sizes" else list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model config fields: {sorted(unknown)}")
+        kw = dict(d)
+        if "anchor_sizes" in kw:
+            kw["anchor_sizes"] = tuple(tuple(x) for x in kw["anchor_sizes"])
+        for k in ("anchor_aspect_ratios", "ellipse_roi_sizes"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
+
+
+@dataclass
+class TrainConfig:
+    """Training schedule (SGD with a step learning-rate schedule, as in the paper)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 0.02
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    lr_steps: tuple = (0.7, 0.9)  # fractions of the total iterations where lr is divided by 10
+    warmup_iters: int = 200
+    augment: bool = True
+    seed: int = 0
+    val_every_epochs: int = 1
+    max_iters: int = 0  # > 0: stop after this many iterations (overrides epochs)
+    num_workers: int = 0
+    amp: bool = True  # mixed precision when CUDA is available
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        d["lr_steps"] = list(self.lr_steps)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown training config fields: {sorted(unknown)}")
+        kw = dict(d)
+        kw["model"] = ModelConfig.from_dict(kw.get("model", {}))
+        if "lr_steps" in kw:
+            kw["lr_steps"] = tuple(kw["lr_steps"])
+        return cls(**kw)

@@ -206,22 +206,34 @@ def sample_ellipse_points(ellipses: np.ndarray, n: int = 64) -> np.ndarray:
 
 
 def fit_ellipse_to_points(points: np.ndarray) -> np.ndarray:
-    """Least-squares ellipse through >= 5 boundary points (..., 2): algebraic fit, SVD of the design matrix.
+    """Least-squares ellipse through >= 5 boundary points ``(..., N, 2)``: algebraic fit, SVD of the design matrix.
 
-    Used to cross-check projections and renders; exact for points that lie on an ellipse.
-    Points are centred and scaled first (Hartley-style) for conditioning.
+    Returns ``(..., 5)``. Used to cross-check projections and renders; exact for points that
+    lie on an ellipse. Points are centred and scaled first (Hartley-style) for conditioning.
+    Raises ``ValueError`` for fewer than 5 points and :class:`GeometryError` when the best
+    conic is not an ellipse.
     """
     p = np.asarray(points, float)
-    mean = p.mean(axis=0)
-    scale = np.sqrt(((p - mean) ** 2).sum(axis=1).mean() / 2) or 1.0
-    q = (p - mean) / scale
-    x, y = q[:, 0], q[:, 1]
-    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    if p.ndim < 2 or p.shape[-1] != 2 or p.shape[-2] < 5:
+        raise ValueError(f"fitting an ellipse needs (..., N >= 5, 2) points, got shape {p.shape}")
+    mean = p.mean(axis=-2)
+    scale = np.sqrt(((p - mean[..., None, :]) ** 2).sum(axis=-1).mean(axis=-1) / 2)
+    scale = np.where(scale > 0, scale, 1.0)
+    q = (p - mean[..., None, :]) / scale[..., None, None]
+    x, y = q[..., 0], q[..., 1]
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)
+    if design.shape[-2] < 6:  # the null vector of a 5 x 6 system needs a square V: pad with a zero row
+        design = np.concatenate([design, np.zeros(design.shape[:-2] + (6 - design.shape[-2], 6))], axis=-2)
     _, _, vt = np.linalg.svd(design, full_matrices=False)
-    a, b, c, d, e, f = vt[-1]
-    conic_n = np.array([[a, b / 2, d / 2], [b / 2, c, e / 2], [d / 2, e / 2, f]])
-    t = np.array([[1 / scale, 0, -mean[0] / scale], [0, 1 / scale, -mean[1] / scale], [0, 0, 1]])
-    return conic_to_ellipse(t.T @ conic_n @ t)
+    a, b, c, d, e, f = np.moveaxis(vt[..., -1, :], -1, 0)
+    conic_n = np.stack([
+        np.stack([a, b / 2, d / 2], -1), np.stack([b / 2, c, e / 2], -1), np.stack([d / 2, e / 2, f], -1)
+    ], -2)
+    t = np.zeros(p.shape[:-2] + (3, 3))
+    t[..., 0, 0] = t[..., 1, 1] = 1 / scale
+    t[..., :2, 2] = -mean / scale[..., None]
+    t[..., 2, 2] = 1.0
+    return conic_to_ellipse(np.swapaxes(t, -1, -2) @ conic_n @ t)
 
 
 @dataclass(frozen=True)

@@ -65,13 +65,16 @@ def rotation_error(est: Ellipsoid, gt: Ellipsoid, gap: float = DISTINCT_GAP) -> 
     if kind == "spheroid":
         g01, g12 = _relative_gap(r_gt[0], r_gt[1]), _relative_gap(r_gt[1], r_gt[2])
         axis = 2 if g01 <= g12 else 0  # the axis that differs from the other two
-        cos = abs(float(rot_gt[:, axis] @ rot_est[:, axis]))
-        return float(np.arccos(np.clip(cos, 0.0, 1.0)))
-    # triaxial: geodesic distance min over R_est diag(flip)
+        a, b = rot_gt[:, axis], rot_est[:, axis]
+        # atan2(|a x b|, |a . b|): the angle modulo sign, accurate also near 0 (arccos is not)
+        return float(np.arctan2(np.linalg.norm(np.cross(a, b)), abs(float(a @ b))))
+    # triaxial: geodesic distance min over R_est diag(flip); the best flip has the largest trace
     rel = rot_gt.T @ rot_est  # (3, 3)
     traces = (np.diagonal(rel)[None, :] * _PROPER_FLIPS).sum(axis=1)
-    cos = np.clip((traces.max() - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.arccos(cos))
+    best = rel * _PROPER_FLIPS[int(np.argmax(traces))][None, :]
+    # angle = atan2(sin, cos) with sin from the skew part, cos from the trace (accurate at 0 and pi)
+    skew = np.array([best[2, 1] - best[1, 2], best[0, 2] - best[2, 0], best[1, 0] - best[0, 1]])
+    return float(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(best) - 1.0)))
 
 
 def ellipsoid_errors(est: Ellipsoid, gt: Ellipsoid) -> dict:

@@ -27,10 +27,19 @@ def ellipse_polygons(ellipses: np.ndarray, n: int = POLYGON_VERTICES) -> np.ndar
     return shapely.polygons(sample_ellipse_points(e, n))
 
 
-def _iou_of_polygons(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+def _iou_of_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of paired ``(K, 5)`` ellipses by polygon clipping, clipped to [0, 1].
+
+    Each pair is moved so that the first ellipse's centre is the origin before
+    clipping: GEOS then works on small coordinates, so far-away ellipses (an image
+    origin thousands of pixels away) keep full precision.
+    """
+    shift = np.zeros_like(a)
+    shift[:, :2] = a[:, :2]
+    pa, pb = ellipse_polygons(a - shift), ellipse_polygons(b - shift)
     inter = shapely.area(shapely.intersection(pa, pb))
     union = shapely.area(pa) + shapely.area(pb) - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-300), 0.0)
+    return np.clip(np.where(union > 0, inter / np.maximum(union, 1e-300), 0.0), 0.0, 1.0)
 
 
 def ellipse_iou(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
@@ -45,7 +54,7 @@ def ellipse_iou(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
         & (np.minimum(ba[:, 3], bb[:, 3]) > np.maximum(ba[:, 1], bb[:, 1]))
     )
     if overlap.any():
-        out[overlap] = _iou_of_polygons(ellipse_polygons(a[overlap]), ellipse_polygons(b[overlap]))
+        out[overlap] = _iou_of_pairs(a[overlap], b[overlap])
     return out.reshape(shape)
 
 
@@ -66,8 +75,7 @@ def ellipse_iou_matrix(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
     )
     i, j = np.nonzero(overlap)
     if len(i):
-        pa, pb = ellipse_polygons(a), ellipse_polygons(b)
-        out[i, j] = _iou_of_polygons(pa[i], pb[j])
+        out[i, j] = _iou_of_pairs(a[i], b[j])
     return out
 
 

@@ -1,0 +1,296 @@
+"""Joint GTSAM refinement of many ellipsoids from their ellipse detections.
+
+One factor graph holds every object. Object ``i`` has two variables: its pose ``q<i>``
+(``gtsam.Pose3``: rotation R, columns are the axis directions, translation the centre) and its
+log-radii ``r<i>`` (a 3-vector, ``radii = exp(r)``). Each detection is one
+:func:`quadric_slam.quadric_factor.make_quadric_factor` (``C* = P Q* P^T`` compared with the detected
+ellipse in pixels, analytic Jacobians), whitened by the detection's sigma and wrapped in a robust
+kernel. Camera poses are constants by default; with ``refine_poses=True`` each camera that saw
+something becomes a Pose3 variable ``x<j>`` with a ``PriorFactorPose3`` at its input pose.
+
+A weak prior on each object's log-radii (at the initial log-radii, ``log_radii_prior_sigma``, default
+1.0, i.e. a factor e on the radii) removes the one-parameter ambiguity that two views leave (a quadric
+is fixed by two views only up to a one-parameter family) and keeps few-view systems well posed; with
+three or more good views it has no visible effect (it shifts an exact solution by ~1e-8 m).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from .camera import Camera
+from .ellipsoid import Ellipsoid
+from .quadric_factor import (
+    INVALID_RESIDUAL_PX,
+    ellipse_residual,
+    make_noise_model,
+    make_quadric_factor,
+    residual_sigmas,
+)
+
+
+@dataclass
+class EllipseObservation:
+    """One detection of an object: the image it was seen in, the ellipse, and its 1-sigma (or None)."""
+
+    view: str  # image name (key into the cameras dict)
+    ellipse: np.ndarray  # (5,) (cx, cy, a, b, theta), pixels / radians
+    sigma: np.ndarray | None = None  # (5,) 1-sigma of (cx, cy, a, b, theta), or None -> default_sigma_px
+
+
+@dataclass
+class RefinementResult:
+    """What :func:`refine_ellipsoids` returns (lists in the order of the input objects).
+
+    - ``ellipsoids``: refined ellipsoids (radii in the order of the variables, not sorted).
+    - ``covariances``: per object a 9x9 marginal covariance over ``(position (3, world frame, m),
+      rotation (3, rotation vector in the ellipsoid's body frame: R' = R Exp(omega), rad),
+      log-radii (3))``, or None when it could not be computed (indeterminate system, no
+      detections, or ``compute_covariance=False``). GTSAM's own Pose3 tangent is ``(omega, v)`` with
+      ``v`` in the body frame; it is reordered and ``v`` rotated to the world (``dc = R v``).
+    - ``reprojection_rms_px``: per object ``sqrt(mean over its detections of |r|^2)`` where ``r`` is the
+      unwhitened 5-vector residual (centre difference, and the Frobenius difference of the
+      square-root shape matrices ``R diag(a, b) R^T``), in pixels. ``nan`` with no detections, ``inf``
+      when a detection no longer projects (ellipsoid behind / around its camera).
+    - ``camera_to_world``: the refined camera poses (equal to the input when ``refine_poses=False``).
+    - ``iterations``, ``initial_error``, ``final_error``: Levenberg-Marquardt's iteration count and the
+      graph's error (GTSAM's ``0.5 * sum of robust whitened squared residuals``, priors included) before
+      and after.
+    """
+
+    ellipsoids: list[Ellipsoid]
+    covariances: list[np.ndarray | None]
+    reprojection_rms_px: list[float]
+    camera_to_world: dict[str, np.ndarray]
+    iterations: int
+    initial_error: float
+    final_error: float
+
+
+def _pose_key(i: int) -> int:
+    return gtsam.symbol("q", i)
+
+
+def _radii_key(i: int) -> int:
+    return gtsam.symbol("r", i)
+
+
+def _camera_key(j: int) -> int:
+    return gtsam.symbol("x", j)
+
+
+def _orthonormal(r: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(np.asarray(r, float))
+    out = u @ vt
+    if np.linalg.det(out) < 0:
+        out = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    return out
+
+
+def _pose3(matrix4: np.ndarray) -> gtsam.Pose3:
+    m = np.asarray(matrix4, float)
+    return gtsam.Pose3(gtsam.Rot3(_orthonormal(m[:3, :3])), m[:3, 3].copy())
+
+
+def _to_design_covariance(pose_cov: np.ndarray, cross: np.ndarray, radii_cov: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Reorder a GTSAM joint ``[(omega, v), s]`` covariance into ``(position (world), omega, s)``."""
+    full = np.zeros((9, 9))
+    full[:6, :6] = pose_cov
+    full[:6, 6:] = cross
+    full[6:, :6] = cross.T
+    full[6:, 6:] = radii_cov
+    jac = np.zeros((9, 9))
+    jac[0:3, 3:6] = rotation  # dc = R v
+    jac[3:6, 0:3] = np.eye(3)  # omega
+    jac[6:9, 6:9] = np.eye(3)
+    out = jac @ full @ jac.T
+    return 0.5 * (out + out.T)
+
+
+def _spd_or_none(cov: np.ndarray) -> np.ndarray | None:
+    if not np.all(np.isfinite(cov)):
+        return None
+    w = np.linalg.eigvalsh(cov)
+    return cov if w[0] > 0 else None
+
+
+def _object_covariance(marginals: gtsam.Marginals, i: int, rotation: np.ndarray) -> np.ndarray | None:
+    pk, rk = _pose_key(i), _radii_key(i)
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector([pk, rk]))
+    cov = _to_design_covariance(jm.at(pk, pk), jm.at(pk, rk), jm.at(rk, rk), rotation)
+    return _spd_or_none(cov)
+
+
+def refine_ellipsoids(
+    initial: list[Ellipsoid],
+    observations: list[list[EllipseObservation]],
+    cameras: dict[str, Camera],
+    *,
+    refine_poses: bool = False,
+    pose_prior_sigmas: tuple[float, float] = (0.01, 0.01),  # rad, m
+    default_sigma_px: float = 1.0,
+    robust: str = "huber",
+    robust_k: float = 1.345,
+    compute_covariance: bool = True,
+    max_iterations: int = 100,
+    log_radii_prior_sigma: float | None = 1.0,
+    relative_error_tol: float = 1e-10,
+    absolute_error_tol: float = 1e-12,
+) -> RefinementResult:
+    """Refine all ellipsoids jointly (one Levenberg-Marquardt solve) from their ellipse detections.
+
+    ``observations[i]`` are object ``i``'s detections; their ``view`` names key ``cameras``.
+    ``robust`` is ``'huber'``, ``'cauchy'`` or ``'none'`` with threshold ``robust_k`` (in whitened units).
+    ``pose_prior_sigmas = (rotation rad, translation m)`` of each camera's pose prior (only used with
+    ``refine_poses``). ``log_radii_prior_sigma`` (None: no prior) is the weak prior described in the
+    module docstring. An object with no detections is returned unchanged (covariance None, rms nan).
+    See :class:`RefinementResult` for the outputs' conventions.
+    """
+    if len(initial) != len(observations):
+        raise ValueError(f"{len(initial)} initial ellipsoids but {len(observations)} observation lists")
+    for obs in observations:
+        for o in obs:
+            if o.view not in cameras:
+                raise ValueError(f"observation names view {o.view!r}, which is not in cameras")
+
+    used_views = sorted({o.view for obs in observations for o in obs})
+    cam_index = {v: j for j, v in enumerate(used_views)}
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+
+    if refine_poses:
+        rot_sigma, trans_sigma = (float(x) for x in pose_prior_sigmas)
+        pose_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rot_sigma] * 3 + [trans_sigma] * 3))
+        for v in used_views:
+            key = _camera_key(cam_index[v])
+            pose = _pose3(cameras[v].camera_to_world)
+            values.insert(key, pose)
+            graph.add(gtsam.PriorFactorPose3(key, pose, pose_noise))
+
+    active = [i for i, obs in enumerate(observations) if obs]
+    for i in active:
+        e = initial[i]
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = e.rotation, e.center
+        values.insert(_pose_key(i), _pose3(t))
+        log_r = np.log(np.asarray(e.radii, float))
+        values.insert(_radii_key(i), log_r)
+        if log_radii_prior_sigma is not None:
+            graph.add(
+                gtsam.PriorFactorVector(
+                    _radii_key(i), log_r, gtsam.noiseModel.Isotropic.Sigma(3, float(log_radii_prior_sigma))
+                )
+            )
+        for o in observations[i]:
+            noise = make_noise_model(residual_sigmas(o.ellipse, o.sigma, default_sigma_px), robust, robust_k)
+            ckey = _camera_key(cam_index[o.view]) if refine_poses else None
+            graph.add(make_quadric_factor(_pose_key(i), _radii_key(i), cameras[o.view], o.ellipse, noise, camera_pose_key=ckey))
+
+    if not active:
+        return RefinementResult(
+            ellipsoids=list(initial),
+            covariances=[None] * len(initial),
+            reprojection_rms_px=[math.nan] * len(initial),
+            camera_to_world={v: np.array(c.camera_to_world) for v, c in cameras.items()},
+            iterations=0,
+            initial_error=0.0,
+            final_error=0.0,
+        )
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(max_iterations))
+    params.setRelativeErrorTol(relative_error_tol)
+    params.setAbsoluteErrorTol(absolute_error_tol)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    initial_error = float(graph.error(values))
+    result = optimizer.optimize()
+    final_error = float(graph.error(result))
+
+    camera_to_world = {v: np.array(c.camera_to_world) for v, c in cameras.items()}
+    refined_cameras = dict(cameras)
+    if refine_poses:
+        for v in used_views:
+            m = result.atPose3(_camera_key(cam_index[v])).matrix()
+            camera_to_world[v] = m
+            c = cameras[v]
+            refined_cameras[v] = Camera(c.K, c.width, c.height, m)
+
+    ellipsoids = list(initial)
+    rms = [math.nan] * len(initial)
+    poses: dict[int, np.ndarray] = {}
+    for i in active:
+        pose = result.atPose3(_pose_key(i)).matrix()
+        log_r = result.atVector(_radii_key(i))
+        poses[i] = pose
+        ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_r), pose[:3, :3].copy())
+        sq = []
+        for o in observations[i]:
+            r = ellipse_residual(pose, log_r, refined_cameras[o.view], o.ellipse)
+            sq.append(INVALID_RESIDUAL_PX**2 * 5 if r is None else float(r @ r))
+        rms[i] = math.inf if any(s >= INVALID_RESIDUAL_PX**2 * 5 for s in sq) else math.sqrt(float(np.mean(sq)))
+
+    covariances: list[np.ndarray | None] = [None] * len(initial)
+    if compute_covariance:
+        covariances = _covariances(graph, result, active, poses, observations, refine_poses, cam_index)
+
+    return RefinementResult(
+        ellipsoids=ellipsoids,
+        covariances=covariances,
+        reprojection_rms_px=rms,
+        camera_to_world=camera_to_world,
+        iterations=int(optimizer.iterations()),
+        initial_error=initial_error,
+        final_error=final_error,
+    )
+
+
+def _covariances(
+    graph: gtsam.NonlinearFactorGraph,
+    result: gtsam.Values,
+    active: list[int],
+    poses: dict[int, np.ndarray],
+    observations: list[list[EllipseObservation]],
+    refine_poses: bool,
+    cam_index: dict[str, int],
+) -> list[np.ndarray | None]:
+    """Per-object 9x9 marginals; if the whole graph is indeterminate, each object is tried on its own."""
+    n = len(observations)
+    out: list[np.ndarray | None] = [None] * n
+    try:
+        marginals = gtsam.Marginals(graph, result)
+    except RuntimeError:
+        marginals = None
+    if marginals is not None:
+        for i in active:
+            try:
+                out[i] = _object_covariance(marginals, i, poses[i][:3, :3])
+            except RuntimeError:
+                out[i] = None
+        return out
+    # Fallback: the sub-graph of each object's own factors (and, with refine_poses, the priors of its
+    # cameras), so one indeterminate object does not take every other covariance with it.
+    mine = {_pose_key(i): i for i in active}
+    mine.update({_radii_key(i): i for i in active})
+    groups: dict[int, gtsam.NonlinearFactorGraph] = {i: gtsam.NonlinearFactorGraph() for i in active}
+    camera_priors: dict[int, gtsam.NonlinearFactor] = {}
+    for k in range(graph.size()):
+        f = graph.at(k)
+        keys = list(f.keys())
+        owners = {mine[key] for key in keys if key in mine}
+        if len(owners) == 1:
+            groups[owners.pop()].add(f)
+        elif not owners and len(keys) == 1:
+            camera_priors[keys[0]] = f
+    for i in active:
+        sub = groups[i]
+        if refine_poses:
+            for view in {o.view for o in observations[i]}:
+                sub.add(camera_priors[_camera_key(cam_index[view])])
+        try:  # extra entries in `result` (other objects' variables) are ignored by Marginals
+            out[i] = _object_covariance(gtsam.Marginals(sub, result), i, poses[i][:3, :3])
+        except RuntimeError:
+            out[i] = None
+    return out

@@ -40,8 +40,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .ellipse import abs_angle_difference, ellipse_bbox
-from .iou import ellipse_iou_matrix
+from .ellipse import abs_angle_difference, ellipse_area, ellipse_bbox
+from .iou import ellipse_iou, ellipse_iou_matrix
 
 #: Recall thresholds of COCO's interpolated AP.
 COCO_RECALL_THRESHOLDS = np.linspace(0.0, 1.0, 101)
@@ -80,9 +80,41 @@ class ImageDetections:
 Similarity = Callable[[ImageDetections], np.ndarray]
 
 
-def ellipse_similarity(image: ImageDetections) -> np.ndarray:
-    """Ellipse IoU of whole ellipses, ``(D, G)`` (the paper's matching criterion)."""
-    return ellipse_iou_matrix(image.pred_ellipses, image.gt_ellipses)
+def ellipse_iou_matrix_above(e1: np.ndarray, e2: np.ndarray, floor: float = 0.0) -> np.ndarray:
+    """Ellipse IoU ``(N, M)``, computed only where it can reach ``floor``; elsewhere 0.
+
+    The bound: the ellipses' intersection lies in their boxes' intersection
+    ``I_box`` and in the smaller ellipse, so with ``I = min(I_box, A1, A2)``
+    (``A = pi a b``) the IoU is at most ``I / (A1 + A2 - I)``. Pairs whose bound
+    is under ``floor`` (less a 1e-3 margin for the polygon approximation) can
+    never match at any threshold ``>= floor`` and are not clipped.
+    """
+    a = np.asarray(e1, float).reshape(-1, 5)
+    b = np.asarray(e2, float).reshape(-1, 5)
+    if floor <= 0.0:
+        return ellipse_iou_matrix(a, b)
+    out = np.zeros((len(a), len(b)))
+    if len(a) == 0 or len(b) == 0:
+        return out
+    ba, bb = ellipse_bbox(a), ellipse_bbox(b)
+    w = np.clip(np.minimum(ba[:, None, 2], bb[None, :, 2]) - np.maximum(ba[:, None, 0], bb[None, :, 0]), 0, None)
+    h = np.clip(np.minimum(ba[:, None, 3], bb[None, :, 3]) - np.maximum(ba[:, None, 1], bb[None, :, 1]), 0, None)
+    area_a, area_b = ellipse_area(a)[:, None], ellipse_area(b)[None, :]
+    inter = np.minimum(w * h, np.minimum(area_a, area_b))
+    bound = inter / (area_a + area_b - inter)
+    i, j = np.nonzero((bound >= floor - 1e-3) & (inter > 0))
+    if len(i):
+        out[i, j] = ellipse_iou(a[i], b[j])
+    return out
+
+
+def ellipse_similarity(image: ImageDetections, floor: float = 0.0) -> np.ndarray:
+    """Ellipse IoU of whole ellipses, ``(D, G)`` (the paper's matching criterion).
+
+    Exact (to 1e-4) where it can reach ``floor``, 0 elsewhere (see
+    :func:`ellipse_iou_matrix_above`).
+    """
+    return ellipse_iou_matrix_above(image.pred_ellipses, image.gt_ellipses, floor)
 
 
 def box_iou_matrix(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
@@ -172,10 +204,11 @@ def match_sorted_detections(similarity: np.ndarray, criteria: Criteria,
         ok &= np.asarray(allowed, bool)[:, None, :]
     taken = np.zeros((t, g), bool)
     rows = np.arange(t)
-    for i in range(d):
+    pools = (~ig, ig) if ig.any() else (None,)  # ordinary GT first, ignore regions only as a fallback
+    for i in np.nonzero(ok.any(axis=(1, 2)))[0]:
         cand = ok[i] & (~taken | ig[None])  # crowd GT may be reused
-        for pool in (~ig, ig):  # ordinary GT first, ignore regions only as a fallback
-            c = cand & pool[None] & ~matched[:, i][:, None]
+        for pool in pools:
+            c = cand if pool is None else cand & pool[None] & ~matched[:, i][:, None]
             if not c.any():
                 continue
             score = np.where(c, sim[i][None], -np.inf)
@@ -282,16 +315,20 @@ class MatchResult:
 class DetectionEvaluator:
     """Sorts, truncates and computes similarities once; then matches any criteria set.
 
-    ``similarities`` maps a name to a :data:`Similarity` (default ``"ellipse"``
+    ``similarities`` maps a name to a :data:`Similarity` (built in: ``"ellipse"``
     ellipse IoU and ``"box"`` enclosing-box IoU); each is computed lazily, once
-    per image.
+    per image. ``iou_floor``: the lowest IoU threshold that will be asked of the
+    built-in ``"ellipse"`` similarity, which then skips the pairs that cannot
+    reach it (:func:`ellipse_iou_matrix_above`); :meth:`match` refuses lower.
     """
 
     def __init__(self, images: Sequence[ImageDetections], max_dets: int = DEFAULT_MAX_DETS,
-                 similarities: dict[str, Similarity] | None = None):
+                 similarities: dict[str, Similarity] | None = None, iou_floor: float = 0.0):
         self.images = list(images)
         self.max_dets = int(max_dets)
-        self.similarities = {"ellipse": ellipse_similarity, "box": ellipse_box_similarity}
+        self.iou_floor = float(iou_floor)
+        self.similarities = {"ellipse": lambda im: ellipse_similarity(im, self.iou_floor),
+                             "box": ellipse_box_similarity}
         self.similarities.update(similarities or {})
         self._prepared = [self._prepare(im) for im in self.images]
         self._kept: list[np.ndarray] = []
@@ -340,6 +377,8 @@ class DetectionEvaluator:
 
     def match(self, criteria: Criteria, similarity: str = "ellipse") -> MatchResult:
         """Match every image under ``criteria`` (angle errors used only where finite)."""
+        if similarity == "ellipse" and criteria.iou.size and criteria.iou.min() < self.iou_floor - 1e-12:
+            raise ValueError(f"IoU threshold {criteria.iou.min()} is under this evaluator's floor {self.iou_floor}")
         use_angle = bool(np.any(np.isfinite(criteria.angle)))
         scores, cats, matched, ignored = [], [], [], []
         n_gt: dict = {}
@@ -403,14 +442,14 @@ def _mean_percent(xs: np.ndarray):
     return None if xs.size == 0 or not np.all(np.isfinite(xs)) else float(100.0 * xs.mean())
 
 
-def detection_metrics(images: Sequence[ImageDetections] | DetectionEvaluator,
+def detection_metrics(images: Sequence[ImageDetections],
                       iou_thresholds: Sequence[float] = threshold_range(0.75, 0.95, 0.05),
                       angle_thresholds_deg: Sequence[float] = threshold_range(10, 2, 2),
                       default_iou: float | None = None,
                       mr_angle_thresholds_deg: Sequence[float] | None = None,
                       box_iou_thresholds: Sequence[float] | None = threshold_range(0.70, 0.90, 0.05),
                       coco_iou_thresholds: Sequence[float] | None = COCO_IOU_THRESHOLDS,
-                      similarity: str = "ellipse",
+                      similarity: Similarity | None = None,
                       max_dets: int = DEFAULT_MAX_DETS) -> dict:
     """The paper's metric dict, in percent (``None`` where undefined).
 
@@ -422,12 +461,17 @@ def detection_metrics(images: Sequence[ImageDetections] | DetectionEvaluator,
     ``coco_iou_thresholds`` with the same similarity), ``MRbox_star`` and
     ``MRbox@t`` (MR over the IoU of the ellipses' enclosing boxes, the paper's
     appendix "MR over Bounding-Box IoU"). ``None`` for a threshold list skips it.
+    ``similarity`` replaces ellipse IoU (not the box IoU of MRbox) as the match
+    criterion, e.g. :func:`ellipse_mask_similarity`.
     """
-    ev = images if isinstance(images, DetectionEvaluator) else DetectionEvaluator(images, max_dets)
     ious = np.asarray(iou_thresholds, float)
     angles = np.asarray(angle_thresholds_deg, float)
     mr_angles = angles if mr_angle_thresholds_deg is None else np.asarray(mr_angle_thresholds_deg, float)
     default = float(ious[0] if default_iou is None else default_iou)
+    floor = min([ious.min(), default] + ([] if coco_iou_thresholds is None else [min(coco_iou_thresholds)]))
+    extra = {} if similarity is None else {"custom": similarity}
+    ev = DetectionEvaluator(images, max_dets, extra, iou_floor=floor)
+    similarity = "ellipse" if similarity is None else "custom"
     out: dict = {}
 
     res = ev.match(Criteria.of(ious), similarity)

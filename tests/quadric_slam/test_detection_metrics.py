@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from quadric_slam.detection_metrics import (
-    COCO_RECALL_THRESHOLDS, Criteria, DetectionEvaluator, ImageDetections, angle_key,
+    COCO_RECALL_THRESHOLDS, Criteria, DetectionEvaluator, ImageDetections, angle_key, ellipse_iou_matrix_above,
     average_precision, box_iou_matrix, detection_metrics, ellipse_box_similarity, iou_key,
     log_average_miss_rate, mask_iou_matrix, match_sorted_detections, threshold_range)
-from quadric_slam.iou import mask_iou, rasterize_ellipse
+from quadric_slam.iou import ellipse_iou_matrix, mask_iou, rasterize_ellipse
 
 
 def far(k: int) -> list[float]:
@@ -238,3 +238,20 @@ def test_metric_dict_without_ground_truth_is_none():
 
 def test_recall_thresholds_are_cocos():
     assert len(COCO_RECALL_THRESHOLDS) == 101 and COCO_RECALL_THRESHOLDS[1] == pytest.approx(0.01)
+
+
+def test_iou_matrix_above_floor_is_exact_where_it_matters():
+    rng = np.random.default_rng(5)
+    n = 40
+    major = rng.uniform(5, 25, n)
+    a = np.c_[rng.uniform(0, 100, (n, 2)), major, major * rng.uniform(0.5, 1, n), rng.uniform(-1.5, 1.5, n)]
+    b = a + rng.normal(0, [1.5, 1.5, 1.5, 0.5, 0.2], (n, 5))
+    b[:, 2:4] = np.abs(b[:, 2:4]) + 0.5
+    exact = ellipse_iou_matrix(a, b)
+    for floor in (0.3, 0.5, 0.75):
+        fast = ellipse_iou_matrix_above(a, b, floor)
+        keep = exact >= floor
+        assert keep.sum() >= 5  # the floor keeps some pairs and drops others
+        np.testing.assert_allclose(fast[keep], exact[keep], atol=1e-12)
+        assert np.all(fast[~keep] < floor)
+        assert np.count_nonzero(fast) < np.count_nonzero(exact)

@@ -8,10 +8,12 @@ ellipse in pixels, analytic Jacobians), whitened by the detection's sigma and wr
 kernel. Camera poses are constants by default; with ``refine_poses=True`` each camera that saw
 something becomes a Pose3 variable ``x<j>`` with a ``PriorFactorPose3`` at its input pose.
 
-A weak prior on each object's log-radii (at the initial log-radii, ``log_radii_prior_sigma``, default
-1.0, i.e. a factor e on the radii) removes the one-parameter ambiguity that two views leave (a quadric
-is fixed by two views only up to a one-parameter family) and keeps few-view systems well posed; with
-three or more good views it has no visible effect (it shifts an exact solution by ~1e-8 m).
+Objects seen in at most ``radii_prior_max_detections`` (default 2) images get a weak prior on their
+log-radii (at the initial log-radii, ``log_radii_prior_sigma``, default 1.0, i.e. a factor e on the
+radii): two views fix a quadric only up to a one-parameter family, so without it the system is
+singular (LM would wander along the family and Marginals would fail). Objects with more detections get
+no prior, so exact data gives the exact ellipsoid. Set ``radii_prior_max_detections`` high to put the
+prior on every object (it then biases an exact 3+-view solution by ~1e-6 m at sigma 1).
 """
 from __future__ import annotations
 
@@ -24,7 +26,6 @@ import numpy as np
 from .camera import Camera
 from .ellipsoid import Ellipsoid
 from .quadric_factor import (
-    INVALID_RESIDUAL_PX,
     ellipse_residual,
     make_noise_model,
     make_quadric_factor,
@@ -83,10 +84,12 @@ def _camera_key(j: int) -> int:
 
 
 def _orthonormal(r: np.ndarray) -> np.ndarray:
+    """The nearest orthonormal matrix, made proper by negating the last column (an ellipsoid's axis
+    sign is immaterial; camera rotations are validated as proper where they are read)."""
     u, _, vt = np.linalg.svd(np.asarray(r, float))
     out = u @ vt
     if np.linalg.det(out) < 0:
-        out = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+        out[:, 2] = -out[:, 2]
     return out
 
 
@@ -137,7 +140,8 @@ def refine_ellipsoids(
     compute_covariance: bool = True,
     max_iterations: int = 100,
     log_radii_prior_sigma: float | None = 1.0,
-    relative_error_tol: float = 1e-10,
+    radii_prior_max_detections: int = 2,
+    relative_error_tol: float = 1e-6,
     absolute_error_tol: float = 1e-12,
 ) -> RefinementResult:
     """Refine all ellipsoids jointly (one Levenberg-Marquardt solve) from their ellipse detections.
@@ -145,8 +149,11 @@ def refine_ellipsoids(
     ``observations[i]`` are object ``i``'s detections; their ``view`` names key ``cameras``.
     ``robust`` is ``'huber'``, ``'cauchy'`` or ``'none'`` with threshold ``robust_k`` (in whitened units).
     ``pose_prior_sigmas = (rotation rad, translation m)`` of each camera's pose prior (only used with
-    ``refine_poses``). ``log_radii_prior_sigma`` (None: no prior) is the weak prior described in the
-    module docstring. An object with no detections is returned unchanged (covariance None, rms nan).
+    ``refine_poses``). ``log_radii_prior_sigma`` (None: never) is the weak prior described in the
+    module docstring, put on objects with at most ``radii_prior_max_detections`` detections.
+    ``relative_error_tol`` / ``absolute_error_tol`` / ``max_iterations`` stop Levenberg-Marquardt.
+    An object with no detections is returned unchanged (covariance None, rms nan). A detection whose
+    ellipsoid does not project (behind / around its camera) costs a large constant during the solve.
     See :class:`RefinementResult` for the outputs' conventions.
     """
     if len(initial) != len(observations):
@@ -178,7 +185,7 @@ def refine_ellipsoids(
         values.insert(_pose_key(i), _pose3(t))
         log_r = np.log(np.asarray(e.radii, float))
         values.insert(_radii_key(i), log_r)
-        if log_radii_prior_sigma is not None:
+        if log_radii_prior_sigma is not None and len(observations[i]) <= radii_prior_max_detections:
             graph.add(
                 gtsam.PriorFactorVector(
                     _radii_key(i), log_r, gtsam.noiseModel.Isotropic.Sigma(3, float(log_radii_prior_sigma))
@@ -226,11 +233,11 @@ def refine_ellipsoids(
         log_r = result.atVector(_radii_key(i))
         poses[i] = pose
         ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_r), pose[:3, :3].copy())
-        sq = []
-        for o in observations[i]:
-            r = ellipse_residual(pose, log_r, refined_cameras[o.view], o.ellipse)
-            sq.append(INVALID_RESIDUAL_PX**2 * 5 if r is None else float(r @ r))
-        rms[i] = math.inf if any(s >= INVALID_RESIDUAL_PX**2 * 5 for s in sq) else math.sqrt(float(np.mean(sq)))
+        residuals = [ellipse_residual(pose, log_r, refined_cameras[o.view], o.ellipse) for o in observations[i]]
+        if any(r is None for r in residuals):  # a detection the refined ellipsoid no longer projects into
+            rms[i] = math.inf
+        else:
+            rms[i] = math.sqrt(float(np.mean([r @ r for r in residuals])))
 
     covariances: list[np.ndarray | None] = [None] * len(initial)
     if compute_covariance:

@@ -1,0 +1,294 @@
+"""Closed-form ellipsoid from multi-view ellipses: the dual-space linear solve of Rubino et al.
+
+(3D Object Localization from Multi-view Image Detections, TPAMI 2018.) Each view ``j`` with camera
+``P_j`` and detected dual conic ``C*_j`` gives ``beta_j vech(C*_j) = G_j vech(Q*)`` (6 equations), where
+``G_j`` (6x10) is the linear map ``vech(Q*) -> vech(P_j Q* P_j^T)``. Stacking the views gives a
+homogeneous system in the 10 entries of ``vech(Q*)`` and one scale ``beta_j`` per view, solved by SVD.
+
+Conditioning (Hartley-style):
+
+- image, per view: ``H_j`` moves the ellipse centre to the origin and scales by
+  ``1 / sqrt((a^2 + b^2) / 2)`` (unit size); ``P_j <- H_j P_j`` and ``C*_j <- H_j C*_j H_j^T``;
+- world: ``X' = (X - t) / sigma`` with ``t`` the object's rough centre (least-squares intersection of
+  the rays through the ellipse centres) and ``sigma`` the RMS distance of the camera centres from it
+  (>= 3 views; on random noisy scenes this beat both the camera centroid and the object's own size as
+  the frame), or the object's rough radius (two views: mean over views of ``depth * sqrt(a b) / f``,
+  so that the sphere prior below is a unit sphere at the origin); ``P_j <- P_j Tw^-1``;
+- each ``P_j`` and ``vech(C*_j)`` is scaled to unit norm, and the off-diagonal entries of every
+  ``vech`` are weighted by sqrt(2) (the equations' residual is then a Frobenius norm).
+
+Nearest valid ellipsoid: ``Q*`` is normalised to ``Q*[3,3] = -1``; the shape matrix
+``Q*[:3,:3] + c c^T`` is eigen-decomposed and its eigenvalues clamped to at least
+``(MIN_RADIUS_FRACTION * largest radius)^2``. The ellipsoid must lie wholly in front of every camera
+that saw it (``min_depth > 0``): if not, its radii are shrunk (uniformly, to 0.9 of the largest scale
+that keeps it in front of every camera); if the solve gave no ellipsoid at all (``Q*[3,3] ~ 0`` or no
+positive eigenvalue) or its centre is behind a camera, it falls back to a sphere at the triangulated
+centre with the rough radius (also shrunk if needed). :func:`initialize_ellipsoid_detailed` tells
+which path was taken.
+
+Two views leave a one-parameter family of dual quadrics tangent to both viewing cones. With
+``allow_two_views`` the member closest (in normalised ``vech`` terms) to the rough sphere is taken:
+the solve fixes ``Q*'[3,3] = -1`` and adds the ridge ``TWO_VIEW_RIDGE * |vech(Q*') - vech(diag(1,1,1,-1))|``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadric_slam.camera import Camera
+from quadric_slam.ellipse import ellipse_to_dual_conic, normalize_ellipses
+from quadric_slam.ellipsoid import Ellipsoid
+from quadric_slam.errors import GeometryError
+
+MIN_RADIUS_FRACTION = 1e-2  # eigenvalue clamp: no radius below 1 % of the largest
+TWO_VIEW_RIDGE = 0.01  # weight of the sphere prior in the two-view solve (normalised units)
+SHRINK_MARGIN = 0.9  # shrunk ellipsoids keep 10 % of the distance to the nearest camera plane
+DEFAULT_MIN_RAY_ANGLE_DEG = 0.5  # viewing rays closer to parallel than this are degenerate
+
+_IU4 = np.triu_indices(4)
+_IU3 = np.triu_indices(3)
+_W3 = np.where(_IU3[0] == _IU3[1], 1.0, np.sqrt(2.0))  # sqrt(2) on the off-diagonal vech entries
+
+
+def _quadric_basis() -> np.ndarray:
+    """The 10 symmetric 4x4 matrices ``E_k`` with ``Q = sum_k vech(Q)_k E_k``."""
+    basis = np.zeros((10, 4, 4))
+    for k, (i, j) in enumerate(zip(*_IU4)):
+        basis[k, i, j] = basis[k, j, i] = 1.0
+    return basis
+
+
+QUADRIC_BASIS = _quadric_basis()
+_VECH_SPHERE = np.diag([1.0, 1.0, 1.0, -1.0])[_IU4]
+
+
+def vech_quadric(q: np.ndarray) -> np.ndarray:
+    """``vech`` (..., 10) of symmetric 4x4 matrices (upper triangle, row by row)."""
+    return np.asarray(q, float)[..., _IU4[0], _IU4[1]]
+
+
+def unvech_quadric(v: np.ndarray) -> np.ndarray:
+    """The symmetric 4x4 matrix of a ``vech`` 10-vector."""
+    return np.einsum("k,kij->ij", np.asarray(v, float), QUADRIC_BASIS)
+
+
+def projection_maps(p: np.ndarray) -> np.ndarray:
+    """``G`` (N, 6, 10): the linear maps ``vech(Q*) -> vech(P_j Q* P_j^T)`` for cameras ``P`` (N, 3, 4)."""
+    pqp = np.einsum("nij,kjl,nml->nkim", p, QUADRIC_BASIS, p)  # (N, 10, 3, 3)
+    return np.swapaxes(pqp[..., _IU3[0], _IU3[1]], 1, 2)
+
+
+@dataclass
+class InitializationResult:
+    """The initial ellipsoid and how it was found.
+
+    ``method``: ``'linear'`` (the SVD solve, possibly with clamped eigenvalues), ``'linear-shrunk'``
+    (radii shrunk to keep it in front of every camera), ``'sphere-fallback'`` (triangulated centre,
+    rough radius). ``clamped``: eigenvalues were clamped. ``singular_values``: of the normalised system.
+    """
+
+    ellipsoid: Ellipsoid
+    method: str
+    clamped: bool
+    singular_values: np.ndarray
+    rough_center: np.ndarray
+    rough_radius: float
+
+
+def _viewing_rays(cameras: list[Camera], ellipses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origins (N, 3) and unit world directions (N, 3) of the rays through the ellipse centres."""
+    origins = np.stack([c.center for c in cameras])
+    dirs = []
+    for cam, e in zip(cameras, ellipses):
+        d_cam = np.linalg.solve(cam.K, np.array([e[0], e[1], 1.0]))
+        d = cam.camera_to_world[:3, :3] @ d_cam
+        dirs.append(d / np.linalg.norm(d))
+    return origins, np.stack(dirs)
+
+
+def triangulate_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Least-squares intersection (3,) of rays ``origins + t directions`` (directions unit)."""
+    proj = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]  # I - d d^T
+    a = proj.sum(axis=0)
+    b = np.einsum("nij,nj->i", proj, origins)
+    return np.linalg.solve(a, b)
+
+
+def _check_ray_geometry(directions: np.ndarray, min_ray_angle_deg: float) -> None:
+    cross = np.cross(directions[:, None, :], directions[None, :, :])
+    max_sin = float(np.sqrt((cross**2).sum(-1)).max())
+    if max_sin < np.sin(np.radians(min_ray_angle_deg)):
+        raise GeometryError(
+            "degenerate geometry: all cameras lie on one ray through the object "
+            f"(the viewing rays through the ellipse centres are parallel within {min_ray_angle_deg:g} deg)"
+        )
+
+
+def _world_normalisation(center: np.ndarray, scale: float) -> np.ndarray:
+    """``Tw`` (4x4) with ``X' = Tw X = (X - center) / scale``."""
+    tw = np.eye(4)
+    tw[:3, :3] /= scale
+    tw[:3, 3] = -center / scale
+    return tw
+
+
+def _image_normalisation(e: np.ndarray) -> np.ndarray:
+    """``H`` (N, 3, 3) moving each ellipse's centre to the origin and scaling it to unit size."""
+    s = np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2))
+    h = np.zeros((len(e), 3, 3))
+    h[:, 0, 0] = h[:, 1, 1] = 1.0 / s
+    h[:, :2, 2] = -e[:, :2] / s[:, None]
+    h[:, 2, 2] = 1.0
+    return h
+
+
+def _linear_system(cameras: list[Camera], ellipses: np.ndarray, tw_inv: np.ndarray) -> np.ndarray:
+    """The stacked normalised system (6N, 10 + N) over ``(vech(Q*'), beta_1..beta_N)``."""
+    n = len(cameras)
+    h = _image_normalisation(ellipses)
+    p = h @ np.stack([c.P for c in cameras]) @ tw_inv
+    p /= np.linalg.norm(p, axis=(1, 2), keepdims=True)
+    unit = ellipses.copy()
+    unit[:, :2] = 0.0
+    unit[:, 2:4] /= np.sqrt(0.5 * (ellipses[:, 2] ** 2 + ellipses[:, 3] ** 2))[:, None]
+    c = ellipse_to_dual_conic(unit)[:, _IU3[0], _IU3[1]] * _W3  # (N, 6)
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    g = projection_maps(p) * _W3[None, :, None]  # (N, 6, 10)
+    system = np.zeros((6 * n, 10 + n))
+    system[:, :10] = g.reshape(6 * n, 10)
+    rows = np.arange(6 * n)
+    system[rows, 10 + rows // 6] = -c.reshape(-1)
+    return system
+
+
+def _solve_homogeneous(system: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    _, sv, vt = np.linalg.svd(system, full_matrices=False)  # thin SVD: same last singular vector, ~100x faster
+    return vt[-1, :10], sv
+
+
+def _solve_two_view(system: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimise ``|A w|^2 + ridge^2 |q - q_sphere|^2`` with ``q[9] = Q*'[3,3] = -1`` fixed."""
+    n_unk = system.shape[1]
+    free = [k for k in range(n_unk) if k != 9]
+    ridge = np.zeros((10, n_unk))
+    ridge[np.arange(10), np.arange(10)] = TWO_VIEW_RIDGE
+    a = np.vstack([system, ridge])
+    rhs = np.concatenate([np.zeros(len(system)), TWO_VIEW_RIDGE * _VECH_SPHERE])
+    rhs = rhs - a[:, 9] * -1.0
+    sol, *_ = np.linalg.lstsq(a[:, free], rhs, rcond=None)
+    w = np.empty(n_unk)
+    w[free] = sol
+    w[9] = -1.0
+    return w[:10], np.linalg.svd(system, compute_uv=False)
+
+
+def _shrink_to_front(center: np.ndarray, shape: np.ndarray, cameras: list[Camera]) -> float:
+    """Largest factor ``k <= 1`` (times the margin) of the radii keeping the ellipsoid in front of all cameras."""
+    k = 1.0
+    for cam in cameras:
+        w2c = cam.world_to_camera
+        n = w2c[2, :3]
+        depth = float(n @ center + w2c[2, 3])
+        support = float(np.sqrt(n @ shape @ n))
+        if support >= depth:
+            k = min(k, SHRINK_MARGIN * depth / support)
+    return k
+
+
+def _all_in_front(e: Ellipsoid, cameras: list[Camera]) -> bool:
+    return all(e.min_depth(c) > 0 and not bool(e.contains(c.center)) for c in cameras)
+
+
+def initialize_ellipsoid_detailed(
+    cameras: list[Camera],
+    ellipses: np.ndarray,
+    *,
+    allow_two_views: bool = True,
+    min_ray_angle_deg: float = DEFAULT_MIN_RAY_ANGLE_DEG,
+) -> InitializationResult:
+    """:func:`initialize_ellipsoid` with the path taken and the diagnostics (see the module docstring)."""
+    ell = np.asarray(ellipses, float)
+    if ell.ndim != 2 or ell.shape[1] != 5:
+        raise ValueError(f"ellipses must have shape (N, 5), got {ell.shape}")
+    if len(cameras) != len(ell):
+        raise ValueError(f"{len(cameras)} cameras but {len(ell)} ellipses (one ellipse per camera)")
+    n = len(cameras)
+    if n < 2:
+        raise GeometryError(f"needs at least 2 views, got {n}")
+    if n == 2 and not allow_two_views:
+        raise GeometryError("needs at least 3 views for the closed-form solve (2 given, allow_two_views=False)")
+    ell = normalize_ellipses(ell)
+
+    origins, dirs = _viewing_rays(cameras, ell)
+    _check_ray_geometry(dirs, min_ray_angle_deg)
+    rough_center = triangulate_rays(origins, dirs)
+    depths = np.array([float(c.to_camera(rough_center)[2]) for c in cameras])
+    if np.any(depths <= 0):
+        raise GeometryError("degenerate geometry: the viewing rays through the ellipse centres meet behind a camera")
+    focal = np.array([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cameras])
+    rough_radius = float(np.mean(depths * np.sqrt(ell[:, 2] * ell[:, 3]) / focal))
+
+    world_scale = rough_radius if n == 2 else float(np.sqrt(np.mean(np.sum((origins - rough_center) ** 2, axis=1))))
+    tw = _world_normalisation(rough_center, world_scale)
+    tw_inv = np.linalg.inv(tw)
+    system = _linear_system(cameras, ell, tw_inv)
+    q_vech, sv = _solve_two_view(system) if n == 2 else _solve_homogeneous(system)
+    q = tw_inv @ unvech_quadric(q_vech) @ tw_inv.T
+
+    def fallback() -> InitializationResult:
+        sphere = Ellipsoid(rough_center, np.full(3, rough_radius), np.eye(3))
+        k = _shrink_to_front(rough_center, sphere.shape_matrix, cameras)
+        sphere = Ellipsoid(rough_center, np.full(3, rough_radius * k), np.eye(3))
+        return InitializationResult(sphere, "sphere-fallback", False, sv, rough_center, rough_radius)
+
+    scale = -q[3, 3]
+    if not np.all(np.isfinite(q)) or abs(scale) < 1e-12 * np.abs(q).max():
+        return fallback()
+    q = q / scale
+    center = -q[:3, 3]
+    shape = q[:3, :3] + np.outer(center, center)
+    shape = 0.5 * (shape + shape.T)
+    w, v = np.linalg.eigh(shape)
+    if w[-1] <= 0 or not np.all(np.isfinite(w)):
+        return fallback()
+    floor = (MIN_RADIUS_FRACTION**2) * w[-1]
+    clamped = bool(w[0] < floor)
+    w = np.maximum(w, floor)
+    if any(float(c.to_camera(center)[2]) <= 0 for c in cameras):
+        return fallback()
+    order = np.argsort(w)[::-1]
+    w, v = w[order], v[:, order]
+    if np.linalg.det(v) < 0:
+        v[:, 2] = -v[:, 2]
+    radii = np.sqrt(w)
+    ellipsoid = Ellipsoid(center, radii, v)
+    method = "linear"
+    if not _all_in_front(ellipsoid, cameras):
+        k = _shrink_to_front(center, ellipsoid.shape_matrix, cameras)
+        ellipsoid = Ellipsoid(center, radii * k, v)
+        method = "linear-shrunk"
+        if not _all_in_front(ellipsoid, cameras):
+            return fallback()
+    return InitializationResult(ellipsoid, method, clamped, sv, rough_center, rough_radius)
+
+
+def initialize_ellipsoid(
+    cameras: list[Camera],
+    ellipses: np.ndarray,
+    *,
+    allow_two_views: bool = True,
+    min_ray_angle_deg: float = DEFAULT_MIN_RAY_ANGLE_DEG,
+) -> Ellipsoid:
+    """Closed-form ellipsoid (metres) from one ellipse per camera, ``ellipses`` (N, 5) in pixels/radians.
+
+    Needs >= 3 views for the exact linear solve; two views give the regularised solution (see the
+    module docstring) unless ``allow_two_views=False``. Raises :class:`GeometryError` with a message
+    for fewer than 2 views, or degenerate geometry (all cameras on one ray through the object, rays
+    meeting behind a camera); ``min_ray_angle_deg`` is the widest angle between the viewing rays
+    through the ellipse centres that still counts as "one ray". The result lies wholly in front of
+    every camera.
+    """
+    return initialize_ellipsoid_detailed(
+        cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg
+    ).ellipsoid

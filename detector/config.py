@@ -21,6 +21,12 @@ class ModelConfig:
       * Ellipse R-CNN (full):     all True
     """
 
+    # which detector: "ellipse_rcnn" (detector.model) or a 2D baseline of detector.baselines:
+    # "mask_rcnn_plus" (Mask R-CNN+ : trained on whole objects, ellipse = MVEE of the mask) or
+    # "mask_rcnn_visible" (Mask R-CNN*: trained on the visible parts); built by
+    # detector.baselines.build_detector. The baselines use the backbone, FPN, RPN, RoI and
+    # inference fields below and ignore the ellipse-stage ones.
+    architecture: str = "ellipse_rcnn"
     # backbone and FPN
     backbone: str = "resnet18"  # torchvision resnet name
     backbone_last_layer: int = 3  # use layer1..layerN (3 -> up to layer3, stride 16)
@@ -92,6 +98,20 @@ class TrainConfig:
     max_iters: int = 0  # > 0: stop after this many iterations (overrides epochs)
     num_workers: int = 0
     amp: bool = True  # mixed precision when CUDA is available
+    # added for detector.train (schedule details, logging, checkpoints, augmentation ranges)
+    optimizer: str = "sgd"  # "sgd" (the paper) or "adamw" (lr ~1e-3; converges faster from scratch on a CPU budget)
+    lr_gamma: float = 0.1  # lr factor at each of lr_steps
+    warmup_factor: float = 0.001  # linear warmup from lr * warmup_factor to lr over warmup_iters
+    grad_clip_norm: float = 0.0  # > 0: clip the gradient norm (training from scratch)
+    val_every_iters: int = 0  # > 0: validate every this many iterations (else every val_every_epochs)
+    val_max_images: int = 200  # validation subset: the first this many images of the val set
+    checkpoint_every: int = 500  # iterations between checkpoints (also written on stop / SIGINT / SIGTERM)
+    log_every: int = 10  # iterations between log.jsonl training lines
+    flip_prob: float = 0.5
+    rotation_prob: float = 0.5
+    max_rotation_deg: float = 180.0
+    max_shift_frac: float = 0.1
+    cache_images: bool = True  # decode each image once and keep it in memory (uint8)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -13,6 +13,7 @@ COMMANDS = {
     "generate-soe": ("eval.soe", "generate the SOE set (synthetic occluded ellipses)"),
     "generate-fruit": ("eval.fruit_scenes", "generate fruit scenes (SOF analogue, 3D test sets)"),
     "contact-sheet": ("eval.contact_sheet", "draw a grid of samples with their ground-truth ellipses"),
+    "fddb-cv": ("eval.fddb", "FDDB 10-fold cross-validation (train on nine folds, test on the tenth; Table FDDB)"),
 }
 
 

@@ -1,0 +1,660 @@
+"""Cross-view association: group ellipse detections of several posed views into objects.
+
+Only the camera poses and the ellipses are used (no appearance). The method:
+
+1. **Pair tests** (vectorised over all candidate pairs of views i and j): the
+   candidates are the detections of view j within an angular window of each
+   detection's epipolar plane (sorted by the plane's angle about the baseline,
+   binary search: no N_i x N_j matrix). The viewing rays through the two
+   ellipse centres must pass close to each other (the epipolar gate, measured
+   in 3D as the rays' closest distance relative to the object size), meet in
+   front of both cameras, and the object radii implied by the two ellipse sizes
+   at the two depths must agree (size consistency).
+2. **Sphere hypotheses**: every pair that passes gives a sphere (centre
+   triangulated from the two ellipse centres, radius from the ellipse sizes and
+   depths). The sphere is projected exactly (``C* = P Q* P^T``) and the centre
+   and radius corrected for the perspective shift of the ellipse centre.
+3. **Verification in every view**: each hypothesis is projected into all views
+   and compared with that view's detections near its predicted centre (a k-d
+   tree query) by the cost ``|c_obs - c_pred| / s_pred + |log(s_obs / s_pred)|``
+   with ``s = sqrt(a b)`` (the ellipse's mean radius, pixels). Matches under
+   ``max_match_cost`` support the hypothesis.
+4. **Global assignment**: hypotheses are accepted greedily by (number of
+   supporting views, mean cost) with lazy re-evaluation, so each detection is
+   used at most once and each object gets at most one detection per view.
+   Accepted tracks are then re-triangulated from all their views and extended
+   into the views they missed by a Hungarian assignment per view
+   (``scipy.optimize.linear_sum_assignment``) over the still unused detections.
+5. A second round seeds hypotheses from *every* view pair among the leftover
+   detections (objects seen in few views); what remains is reported unassigned.
+
+When a detection carries an ``object_id`` (a known association), it is used
+as is: those detections form their tracks directly and take no part in the
+geometric association.
+
+Units: metres in 3D, pixels in 2D. Views are indexed 0..V-1 in the order of
+the ``cameras`` list.
+"""
+from __future__ import annotations
+
+import heapq
+import sys
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from quadric_slam.camera import Camera
+from quadric_slam.ellipse import dual_conic_to_ellipse
+
+
+@dataclass
+class AssociationConfig:
+    """Gates and weights of the association (dimensionless unless stated)."""
+
+    max_ray_gap: float = 0.5
+    """Pair gate: closest distance of the two centre rays over the mean implied radius."""
+    max_radius_log_ratio: float = float(np.log(1.8))
+    """Pair gate: |log(r_i / r_j)| of the radii implied by the two ellipses (elongated objects vary)."""
+    max_match_cost: float = 0.45
+    """Verification gate on ``|dc| / s_pred + size_weight * |log(s_obs / s_pred)|``."""
+    size_weight: float = 1.0
+    pixel_tolerance: float = 1.0
+    """Pixels of centre distance and of mean-radius difference forgiven in the cost (detection noise)."""
+    refinement_passes: int = 2
+    duplicate_cell: float = 0.2
+    """Seed spheres closer than this fraction of the median radius (same radius bin) are verified once."""
+    min_support_fraction: float = 0.4
+    """A track must be detected in at least this fraction of the views its sphere projects into
+    (centre inside the image); removes ghost tracks made of false positives in a few of many views."""
+    """Accepted tracks are re-triangulated from all their views and re-verified this many times."""
+    candidates_per_view: int = 4
+    partners_per_detection: int = 3
+    """In a pair test each detection keeps its best few partners in the other view (rows and columns)."""
+    """How many nearest detections (by centre) per view each hypothesis keeps as candidates."""
+    min_views: int = 2
+    """A track needs detections in at least this many views to be reported as associated."""
+    all_pairs_up_to: int = 8
+    """With at most this many views every view pair seeds hypotheses; above, ``partners_per_view``."""
+    partners_per_view: int = 4
+    min_parallax_deg: float = 2.0
+    """View pairs whose triangulation angle at the scene is below this seed no hypotheses."""
+    ideal_parallax_deg: float = 40.0
+
+
+@dataclass
+class Association:
+    """The result: tracks (objects) and the detections left unassigned.
+
+    ``tracks[t]`` maps view index -> detection index. ``centers`` (T, 3) and
+    ``radii`` (T,) are the sphere estimates of the tracks (metres), useful as a
+    coarse initial guess. ``unassigned`` lists ``(view, detection)`` pairs;
+    ``unassigned_reason`` gives a short reason for each.
+    """
+
+    tracks: list[dict[int, int]] = field(default_factory=list)
+    centers: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    track_ids: list[int | None] = field(default_factory=list)
+    unassigned: list[tuple[int, int]] = field(default_factory=list)
+    unassigned_reason: list[str] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def ellipse_mean_radius(ellipses: np.ndarray) -> np.ndarray:
+    """``s = sqrt(a b)`` (pixels), the radius of the circle with the ellipse's area."""
+    e = np.asarray(ellipses, float)
+    return np.sqrt(e[..., 2] * e[..., 3])
+
+
+def centre_rays(camera: Camera, centres: np.ndarray) -> np.ndarray:
+    """Unit world directions ``(N, 3)`` of the viewing rays through pixels ``(N, 2)``."""
+    c = np.asarray(centres, float).reshape(-1, 2)
+    homog = np.concatenate([c, np.ones((len(c), 1))], axis=1)
+    d_cam = np.linalg.solve(camera.K, homog.T).T
+    d = d_cam @ camera.camera_to_world[:3, :3].T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def radius_from_apparent_size(mean_radius_px: np.ndarray, distance: np.ndarray, focal_px: float) -> np.ndarray:
+    """Sphere radius (m) whose image has mean radius ``s`` px at ``distance`` m: ``D sin(atan(s / f))``."""
+    half_angle = np.arctan(np.asarray(mean_radius_px, float) / focal_px)
+    return np.asarray(distance, float) * np.sin(half_angle)
+
+
+def _focal(camera: Camera) -> float:
+    return float(np.sqrt(camera.K[0, 0] * camera.K[1, 1]))
+
+
+def project_spheres(camera: Camera, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact image ellipses ``(H, 5)`` of spheres and a validity mask ``(H,)``.
+
+    A sphere is valid when it lies wholly in front of the camera (depth of the
+    centre minus the radius above 1 mm); invalid rows hold NaN.
+    """
+    centers = np.asarray(centers, float).reshape(-1, 3)
+    radii = np.asarray(radii, float).reshape(-1)
+    depth = camera.to_camera(centers)[:, 2]
+    valid = (depth - radii > 1e-3) & np.isfinite(depth) & (radii > 0)
+    out = np.full((len(centers), 5), np.nan)
+    if np.any(valid):
+        c, r = centers[valid], radii[valid]
+        q = np.zeros((len(c), 4, 4))  # Q* of a sphere: [[r^2 I - c c^T, -c], [-c^T, -1]]
+        q[:, :3, :3] = r[:, None, None] ** 2 * np.eye(3) - c[:, :, None] * c[:, None, :]
+        q[:, :3, 3] = -c
+        q[:, 3, :3] = -c
+        q[:, 3, 3] = -1.0
+        p = camera.P
+        out[valid] = dual_conic_to_ellipse(p @ q @ p.T)
+    return out, valid
+
+
+def triangulate_rays(origins: np.ndarray, directions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares closest point to rays, batched: origins/directions ``(H, M, 3)``, weights ``(H, M)``.
+
+    Minimises ``sum_m w_m |(I - d_m d_m^T)(x - o_m)|^2``; rays with weight 0 are ignored.
+    """
+    o = np.asarray(origins, float)
+    d = np.asarray(directions, float)
+    w = np.ones(o.shape[:-1]) if weights is None else np.asarray(weights, float)
+    proj = np.eye(3) - d[..., :, None] * d[..., None, :]  # (H, M, 3, 3)
+    a = np.einsum("hm,hmij->hij", w, proj)
+    b = np.einsum("hm,hmij,hmj->hi", w, proj, o)
+    a = a + 1e-12 * np.eye(3)
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
+# ----------------------------------------------------------------------------- the associator
+
+
+class _Views:
+    """Per-view arrays shared by the association steps."""
+
+    def __init__(self, cameras: list[Camera], ellipses: list[np.ndarray]):
+        self.cameras = cameras
+        self.ellipses = [np.asarray(e, float).reshape(-1, 5) for e in ellipses]
+        self.sizes = [ellipse_mean_radius(e) for e in self.ellipses]
+        self.rays = [centre_rays(c, e[:, :2]) for c, e in zip(cameras, self.ellipses)]
+        self.origins = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
+        self.focals = np.array([_focal(c) for c in cameras])
+        self.trees = [cKDTree(e[:, :2]) if len(e) else None for e in self.ellipses]
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+
+def choose_view_pairs(cameras: list[Camera], config: AssociationConfig) -> list[tuple[int, int]]:
+    """View pairs that seed hypotheses: all pairs for few views, else the best-parallax partners per view.
+
+    The parallax of a pair is the angle at the scene centre (the least-squares
+    closest point to all optical axes) between the two camera centres.
+    """
+    v = len(cameras)
+    if v < 2:
+        return []
+    all_pairs = list(combinations(range(v), 2))
+    if v <= config.all_pairs_up_to:
+        return all_pairs
+    origins = np.stack([c.center for c in cameras])
+    axes = np.stack([c.camera_to_world[:3, 2] for c in cameras])
+    scene = triangulate_rays(origins[None], axes[None])[0]
+    to_cam = origins - scene
+    to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
+    parallax = np.degrees(np.arccos(np.clip(to_cam @ to_cam.T, -1.0, 1.0)))
+    chosen: set[tuple[int, int]] = set()
+    for i in range(v):
+        order = np.argsort(np.abs(parallax[i] - config.ideal_parallax_deg))
+        picked = [j for j in order if j != i and parallax[i, j] >= config.min_parallax_deg][: config.partners_per_view]
+        chosen.update((min(i, j), max(i, j)) for j in picked)
+    return sorted(chosen)
+
+
+def _epipolar_candidates(views: _Views, i: int, j: int, ai: np.ndarray, aj: np.ndarray, config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs ``(a in ai, b in aj)`` whose centre rays lie in nearly the same epipolar plane.
+
+    Every plane through the baseline ``o_i -> o_j`` is an epipolar plane; a ray's
+    plane is its angle ``psi`` about the baseline. Two rays whose closest distance
+    is ``g`` at distance ``rho`` from the baseline differ in ``psi`` by at least
+    ``asin(g / rho)``; with the pair gates (``g < max_ray_gap * r_mean``,
+    ``r_mean <= (1 + exp(max_radius_log_ratio)) / 2 * r_i``, ``r_i = t sin(alpha)``,
+    ``rho = t sin(beta)``: ``alpha`` the ellipse's angular radius, ``beta`` the ray's
+    angle to the baseline) the window ``|dpsi| < asin(k sin(alpha) / sin(beta))``
+    loses no pair that could pass. Detections of view j are sorted by ``psi``
+    and each detection of view i takes the window by binary search, so the cost
+    grows with the number of detections near each epipolar line, not N_i x N_j.
+    """
+    base = views.origins[j] - views.origins[i]
+    length = float(np.linalg.norm(base))
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if length < 1e-9:
+        return empty  # same centre: no parallax, nothing can be triangulated
+    bhat = base / length
+    u = np.cross(bhat, [1.0, 0.0, 0.0] if abs(bhat[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(bhat, u)
+    d1, d2 = views.rays[i][ai], views.rays[j][aj]
+    psi1 = np.arctan2(d1 @ v, d1 @ u)
+    psi2 = np.arctan2(d2 @ v, d2 @ u)
+    sin_beta = np.sqrt(np.maximum(1.0 - (d1 @ bhat) ** 2, 0.0))
+    sin_alpha = np.sin(np.arctan(views.sizes[i][ai] / views.focals[i]))
+    k = config.max_ray_gap * 0.5 * (1.0 + np.exp(config.max_radius_log_ratio)) * 1.05
+    ratio = k * sin_alpha / np.maximum(sin_beta, 1e-12)
+    window = np.where(ratio < 1.0, np.arcsin(np.minimum(ratio, 1.0)), np.pi)
+    order = np.argsort(psi2)
+    ext = np.concatenate([psi2[order] - 2 * np.pi, psi2[order], psi2[order] + 2 * np.pi])  # wrap-around at +-pi
+    ext_idx = np.concatenate([order, order, order])
+    lo = np.searchsorted(ext, psi1 - window, side="left")
+    hi = np.searchsorted(ext, psi1 + window, side="right")
+    hi = np.minimum(hi, lo + len(aj))  # a full window holds every detection once
+    counts = hi - lo
+    if counts.sum() == 0:
+        return empty
+    rows = np.repeat(np.arange(len(ai)), counts)
+    starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    cols = ext_idx[np.arange(counts.sum()) + starts]
+    return ai[rows], aj[cols]
+
+
+def _rank_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Rank (0 = best, lowest score) of each element within its group."""
+    order = np.lexsort((score, groups))
+    g = groups[order]
+    first = np.concatenate([[True], g[1:] != g[:-1]])
+    start = np.maximum.accumulate(np.where(first, np.arange(len(g)), 0))
+    rank = np.empty(len(g), np.int64)
+    rank[order] = np.arange(len(g)) - start
+    return rank
+
+
+def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray], config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere hypotheses ``(centres (H, 3), radii (H,))`` from the gated detection pairs of views i and j.
+
+    Vectorised over all candidate pairs at once (see :func:`_epipolar_candidates`).
+    """
+    ai, aj = np.flatnonzero(active[i]), np.flatnonzero(active[j])
+    none = (np.zeros((0, 3)), np.zeros(0))
+    if len(ai) == 0 or len(aj) == 0:
+        return none
+    ia, jb = _epipolar_candidates(views, i, j, ai, aj, config)
+    if len(ia) == 0:
+        return none
+    o1, o2 = views.origins[i], views.origins[j]
+    d1, d2 = views.rays[i][ia], views.rays[j][jb]  # (P, 3)
+    w0 = o1 - o2
+    b = np.einsum("pi,pi->p", d1, d2)
+    d, e = d1 @ w0, d2 @ w0
+    denom = np.maximum(1.0 - b**2, 1e-12)
+    t1 = (b * e - d) / denom  # distance along ray 1
+    t2 = (e - b * d) / denom  # distance along ray 2
+    p1 = o1 + t1[:, None] * d1
+    p2 = o2 + t2[:, None] * d2
+    gap = np.linalg.norm(p1 - p2, axis=1)
+    r1 = radius_from_apparent_size(views.sizes[i][ia], t1, views.focals[i])
+    r2 = radius_from_apparent_size(views.sizes[j][jb], t2, views.focals[j])
+    r_mean = 0.5 * (r1 + r2)
+    ok = (t1 > r1) & (t2 > r2) & (r1 > 0) & (r2 > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_ratio = np.abs(np.log(np.where(ok, r1 / np.where(ok, r2, 1.0), 1.0)))
+        ok &= (gap < config.max_ray_gap * r_mean) & (log_ratio < config.max_radius_log_ratio)
+        score = np.where(ok, gap / r_mean + log_ratio, np.inf)
+    # keep, per detection, only its best few partners (rows and columns): the rest are ghosts along
+    # the epipolar line that would only cost verification time
+    kp = config.partners_per_detection
+    ok &= (_rank_within(ia, score) < kp) | (_rank_within(jb, score) < kp)
+    sel = np.flatnonzero(ok)
+    if len(sel) == 0:
+        return none
+    c, r = _correct_pair(views, i, j, ia[sel], jb[sel], 0.5 * (p1[sel] + p2[sel]), np.sqrt(r1[sel] * r2[sel]))
+    keep = np.isfinite(r) & (r > 0) & np.all(np.isfinite(c), axis=1)
+    return c[keep], r[keep]
+
+
+def _correct_pair(views: _Views, i: int, j: int, det_i: np.ndarray, det_j: np.ndarray,
+                  centres: np.ndarray, radii: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Refine pair spheres: shift the observed centres by the sphere's perspective offset, re-triangulate, rescale."""
+    obs = [views.ellipses[i][det_i], views.ellipses[j][det_j]]
+    cams = [views.cameras[i], views.cameras[j]]
+    origins = np.stack([views.origins[i], views.origins[j]])
+    for _ in range(iterations):
+        dirs, scale_logs, valid_all = [], [], np.ones(len(centres), bool)
+        for cam, e in zip(cams, obs):
+            pred, valid = project_spheres(cam, centres, radii)
+            valid_all &= valid
+            offset = np.where(valid[:, None], pred[:, :2] - cam.project(centres), 0.0)
+            dirs.append(centre_rays(cam, e[:, :2] - offset))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                scale_logs.append(np.where(valid, np.log(ellipse_mean_radius(e) / ellipse_mean_radius(np.where(valid[:, None], pred, 1.0))), 0.0))
+        d = np.stack(dirs, axis=1)  # (H, 2, 3)
+        new_c = triangulate_rays(np.broadcast_to(origins, d.shape), d)
+        new_r = radii * np.exp(0.5 * (scale_logs[0] + scale_logs[1]))
+        centres = np.where(valid_all[:, None], new_c, centres)
+        radii = np.where(valid_all, new_r, radii)
+    return centres, radii
+
+
+def match_cost(dc_px: np.ndarray, s_obs: np.ndarray, s_pred: np.ndarray, config: AssociationConfig) -> np.ndarray:
+    """``max(dc - tol, 0) / s_pred + w * max(|log(s_obs / s_pred)| - tol / s_pred, 0)`` (dimensionless)."""
+    tol = config.pixel_tolerance
+    with np.errstate(divide="ignore", invalid="ignore"):
+        centre = np.maximum(dc_px - tol, 0.0) / s_pred
+        size = np.maximum(np.abs(np.log(s_obs / s_pred)) - tol / s_pred, 0.0)
+    return centre + config.size_weight * size
+
+
+@dataclass
+class _Hypotheses:
+    """Candidate matches of H sphere hypotheses in V views: detection ids ``(H, V, K)`` (-1 none) and costs."""
+
+    det: np.ndarray
+    cost: np.ndarray
+
+
+def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
+    """Project every hypothesis into every view and keep the K nearest active detections with their costs."""
+    h, v, k = len(centres), len(views), config.candidates_per_view
+    det = np.full((h, v, k), -1, dtype=np.int64)
+    cost = np.full((h, v, k), np.inf)
+    for view in range(v):
+        tree = views.trees[view]
+        if tree is None or h == 0:
+            continue
+        pred, valid = project_spheres(views.cameras[view], centres, radii)
+        cam = views.cameras[view]
+        inside = valid & (pred[:, 0] > -0.5 * cam.width) & (pred[:, 0] < 1.5 * cam.width)
+        inside &= (pred[:, 1] > -0.5 * cam.height) & (pred[:, 1] < 1.5 * cam.height)
+        rows = np.flatnonzero(inside)
+        if len(rows) == 0:
+            continue
+        n = tree.n
+        kk = min(k + 4, n)  # a few extra: inactive detections are filtered out below
+        s_pred = ellipse_mean_radius(pred[rows])
+        bound = float(np.max(s_pred) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
+        dist, idx = tree.query(pred[rows, :2], k=kk, distance_upper_bound=bound)
+        dist, idx = dist.reshape(len(rows), kk), idx.reshape(len(rows), kk)
+        found = idx < n
+        idx_safe = np.where(found, idx, 0)
+        found &= active[view][idx_safe]
+        s_obs = views.sizes[view][idx_safe]
+        c = match_cost(dist, s_obs, s_pred[:, None], config)
+        c = np.where(found & (c < config.max_match_cost), c, np.inf)
+        order = np.argsort(c, axis=1)[:, :k]
+        c_sorted = np.take_along_axis(c, order, axis=1)
+        i_sorted = np.where(np.isfinite(c_sorted), np.take_along_axis(idx_safe, order, axis=1), -1)
+        kw = c_sorted.shape[1]
+        det[rows, view, :kw] = i_sorted
+        cost[rows, view, :kw] = c_sorted
+    return _Hypotheses(det, cost)
+
+
+def _flat_used(used: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """All views' ``used`` flags in one array, and each view's offset into it."""
+    offsets = np.concatenate([[0], np.cumsum([len(u) for u in used])]).astype(np.int64)
+    return np.concatenate(used + [np.zeros(1, bool)]), offsets
+
+
+def _available(gdet: np.ndarray, cost: np.ndarray, used_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per hypothesis and view, the first still unused candidate: ``(slot (..., V), cost (..., V))``; slot -1 none."""
+    ok = (gdet >= 0) & ~used_flat[np.maximum(gdet, 0)] & np.isfinite(cost)
+    first = np.argmax(ok, axis=-1)
+    has = np.take_along_axis(ok, first[..., None], axis=-1)[..., 0]
+    c = np.where(has, np.take_along_axis(cost, first[..., None], axis=-1)[..., 0], np.inf)
+    return np.where(has, first, -1), c
+
+
+def _priority(ccost: np.ndarray) -> tuple[int, float]:
+    finite = np.isfinite(ccost)
+    n = int(finite.sum())
+    return -n, float(ccost[finite].sum() / n) if n else np.inf
+
+
+def _greedy_accept(hyp: _Hypotheses, used: list[np.ndarray], min_views: int) -> list[dict[int, int]]:
+    """Lazy greedy selection by (support, mean cost); marks the detections it takes in ``used``.
+
+    A hypothesis' priority can only worsen as detections get used, so a popped
+    hypothesis whose re-evaluated priority still beats the heap's best is accepted.
+    """
+    h, v = hyp.det.shape[:2]
+    if h == 0:
+        return []
+    used_flat, offsets = _flat_used(used)
+    gdet = np.where(hyp.det >= 0, hyp.det + offsets[:v][None, :, None], -1)
+    slot, ccost = _available(gdet, hyp.cost, used_flat)
+    support = np.isfinite(ccost).sum(axis=1)
+    keep = np.flatnonzero(support >= min_views)
+    if len(keep) == 0:
+        return []
+    best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
+    mean_cost = np.where(np.isfinite(ccost[keep]), ccost[keep], 0.0).sum(axis=1) / support[keep]
+    # identical initial assignments are the same object seen from several seed pairs: keep the cheapest
+    order = np.lexsort((mean_cost, -support[keep]))
+    keep, best, mean_cost = keep[order], best[order], mean_cost[order]
+    _, first = np.unique(best, axis=0, return_index=True)
+    first = np.sort(first)
+    heap = [(-int(support[keep[f]]), float(mean_cost[f]), int(keep[f])) for f in first]
+    heapq.heapify(heap)
+    tracks = []
+    while heap:
+        neg_n, mc, hh = heapq.heappop(heap)
+        s_h, c_h = _available(gdet[hh], hyp.cost[hh], used_flat)
+        pr = _priority(c_h)
+        if -pr[0] < min_views:
+            continue
+        if pr != (neg_n, mc) and heap and pr > heap[0][:2]:
+            heapq.heappush(heap, (*pr, hh))
+            continue
+        track = {int(view): int(hyp.det[hh, view, s_h[view]]) for view in range(v) if s_h[view] >= 0}
+        for view, d in track.items():
+            used_flat[offsets[view] + d] = True
+        tracks.append(track)
+    for view in range(len(used)):
+        used[view][:] = used_flat[offsets[view]:offsets[view + 1]]
+    return tracks
+
+
+def _track_spheres(views: _Views, tracks: list[dict[int, int]], iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere (centre, radius) of each track from all its views (perspective-corrected triangulation)."""
+    t, v = len(tracks), len(views)
+    if t == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    w = np.zeros((t, v))
+    centres_px = np.zeros((t, v, 2))
+    sizes = np.ones((t, v))
+    for ti, track in enumerate(tracks):
+        for view, d in track.items():
+            w[ti, view] = 1.0
+            centres_px[ti, view] = views.ellipses[view][d, :2]
+            sizes[ti, view] = views.sizes[view][d]
+    origins = np.broadcast_to(views.origins, (t, v, 3))
+    offsets = np.zeros((t, v, 2))
+    radii = None
+    centres = None
+    for _ in range(iterations + 1):
+        dirs = np.stack([centre_rays(views.cameras[view], centres_px[:, view] - offsets[:, view]) for view in range(v)], axis=1)
+        centres = triangulate_rays(origins, dirs, w)
+        dist = np.linalg.norm(centres[:, None, :] - views.origins[None], axis=-1)
+        if radii is None:
+            r_each = radius_from_apparent_size(sizes, dist, views.focals[None, :])
+            radii = np.exp((w * np.log(np.maximum(r_each, 1e-12))).sum(1) / w.sum(1))
+        logs = np.zeros((t, v))
+        for view in range(v):
+            pred, valid = project_spheres(views.cameras[view], centres, radii)
+            ok = valid & (w[:, view] > 0)
+            offsets[ok, view] = pred[ok, :2] - views.cameras[view].project(centres[ok])
+            logs[ok, view] = np.log(sizes[ok, view] / ellipse_mean_radius(pred[ok]))
+        radii = radii * np.exp((w * logs).sum(1) / w.sum(1))
+    return centres, radii
+
+
+def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np.ndarray], config: AssociationConfig) -> list[dict[int, int]]:
+    """Re-match every track in every view by a Hungarian assignment (``linear_sum_assignment``).
+
+    Each track's sphere is triangulated from all its current detections; in each
+    view the tracks are assigned to the detections marked in ``free`` by the
+    match cost (gated at ``max_match_cost``), so a detection goes to the track it
+    fits best rather than to the one accepted first. Tracks left with fewer than
+    ``min_views`` views are dropped.
+    """
+    if not tracks:
+        return []
+    centres, radii = _track_spheres(views, tracks)
+    new_tracks: list[dict[int, int]] = [{} for _ in tracks]
+    n_visible = np.zeros(len(tracks), np.int64)
+    for view in range(len(views)):
+        cam = views.cameras[view]
+        pred, valid = project_spheres(cam, centres, radii)
+        with np.errstate(invalid="ignore"):
+            n_visible += valid & (pred[:, 0] >= 0) & (pred[:, 0] <= cam.width - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= cam.height - 1)
+        cand = np.flatnonzero(free[view])
+        if len(cand) == 0:
+            continue
+        rows = np.flatnonzero(valid)
+        if len(rows) == 0:
+            continue
+        # sparse candidate edges (track, free detection) from a k-d tree over the free detections
+        s_pred = ellipse_mean_radius(pred[rows])
+        tree = cKDTree(views.ellipses[view][cand, :2])
+        k = min(config.candidates_per_view + 4, len(cand))
+        bound = float(np.max(s_pred) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
+        dist, idx = tree.query(pred[rows, :2], k=k, distance_upper_bound=bound)
+        dist, idx = dist.reshape(len(rows), k), idx.reshape(len(rows), k)
+        found = idx < len(cand)
+        idx_safe = np.where(found, idx, 0)
+        cost = match_cost(dist, views.sizes[view][cand][idx_safe], s_pred[:, None], config)
+        gated = found & np.isfinite(cost) & (cost < config.max_match_cost)
+        e_row, e_slot = np.nonzero(gated)
+        if len(e_row) == 0:
+            continue
+        e_col, e_cost = idx_safe[e_row, e_slot], cost[e_row, e_slot]
+        # one Hungarian assignment per connected component of the gated bipartite graph (small, independent)
+        n_r, n_c = len(rows), len(cand)
+        graph = coo_matrix((np.ones(len(e_row)), (e_row, n_r + e_col)), shape=(n_r + n_c, n_r + n_c))
+        _, comp = connected_components(graph, directed=False)
+        edge_comp = comp[e_row]
+        order = np.argsort(edge_comp, kind="stable")
+        bounds = np.flatnonzero(np.diff(edge_comp[order])) + 1
+        for group in np.split(order, bounds):
+            r_u, r_inv = np.unique(e_row[group], return_inverse=True)
+            c_u, c_inv = np.unique(e_col[group], return_inverse=True)
+            sub = np.full((len(r_u), len(c_u)), 1e6)
+            sub[r_inv, c_inv] = e_cost[group]
+            rr, cc = linear_sum_assignment(sub)
+            for r, c in zip(rr, cc):
+                if sub[r, c] < config.max_match_cost:
+                    new_tracks[rows[r_u[r]]][view] = int(cand[c_u[c]])
+    return [t for t, nv in zip(new_tracks, n_visible)
+            if len(t) >= config.min_views and len(t) >= config.min_support_fraction * nv]
+
+
+def _merge_duplicate_spheres(centres: np.ndarray, radii: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep one sphere per grid cell of side ``cell`` x the median radius (and radius bin of ~10 %).
+
+    An object seen in many views is seeded by many view pairs with nearly the same
+    sphere; verifying every copy would only repeat work.
+    """
+    if len(centres) < 2 or cell <= 0:
+        return centres, radii
+    side = cell * float(np.median(radii))
+    keys = np.concatenate([np.floor(centres / side), np.floor(np.log(radii) / 0.1)[:, None]], axis=1).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    first = np.sort(first)
+    return centres[first], radii[first]
+
+
+def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.ndarray], config: AssociationConfig,
+                     progress: bool = False) -> list[dict[int, int]]:
+    active = [~u for u in used]
+    cs, rs = [], []
+    for i, j in tqdm(pairs, desc="associating", unit="view pair", file=sys.stderr, disable=not progress):
+        c, r = _pair_hypotheses(views, i, j, active, config)
+        cs.append(c)
+        rs.append(r)
+    if not cs:
+        return []
+    centres, radii = _merge_duplicate_spheres(np.concatenate(cs), np.concatenate(rs), config.duplicate_cell)
+    hyp = _verify(views, centres, radii, active, config)
+    trial = [u.copy() for u in used]
+    tracks = _greedy_accept(hyp, trial, config.min_views)
+    for _ in range(config.refinement_passes):
+        # re-triangulate the accepted tracks from all their views (far more accurate than a pair) and
+        # select again from scratch: refined spheres first, so fragments of one object merge
+        t_c, t_r = _track_spheres(views, tracks)
+        ref = _verify(views, t_c, t_r, active, config)
+        trial = [u.copy() for u in used]
+        tracks = _greedy_accept(ref, trial, config.min_views)
+        tracks += _greedy_accept(hyp, trial, config.min_views)
+    for view, u in enumerate(trial):
+        used[view] |= u
+    return tracks
+
+
+def associate(
+    cameras: list[Camera],
+    ellipses: list[np.ndarray],
+    object_ids: list[np.ndarray] | None = None,
+    config: AssociationConfig | None = None,
+    progress: bool = False,
+) -> Association:
+    """Group detections of posed views into objects.
+
+    ``cameras[v]`` and ``ellipses[v]`` (N_v, 5) describe view v. ``object_ids[v]``
+    (N_v,) int, with -1 for "unknown", gives known associations, used as is (the
+    caller checks that an id appears at most once per view). Returns an
+    :class:`Association`; tracks with known ids come first, in increasing id.
+    """
+    config = config or AssociationConfig()
+    if len(cameras) != len(ellipses):
+        raise ValueError("one ellipse array per camera is required")
+    views = _Views(cameras, ellipses)
+    used = [np.zeros(len(e), bool) for e in views.ellipses]
+    known: dict[int, dict[int, int]] = {}
+    if object_ids is not None:
+        for view, ids in enumerate(object_ids):
+            for d, oid in enumerate(np.asarray(ids, np.int64).reshape(-1)):
+                if oid >= 0:
+                    known.setdefault(int(oid), {})[view] = d
+                    used[view][d] = True
+    known_ids = sorted(known)
+    tracks_known = [known[k] for k in known_ids]
+
+    geo: list[dict[int, int]] = []
+    free = [~u for u in used]  # detections open to geometric association
+    if any(f.any() for f in free):
+        geo = _geometric_round(views, choose_view_pairs(cameras, config), used, config, progress)
+        for _ in range(2):
+            geo = reassign_per_view(views, geo, free, config)
+        if len(views) > config.all_pairs_up_to:  # second round: every view pair, leftover detections only
+            left = [f.copy() for f in free]
+            for tr in geo:
+                for view, d in tr.items():
+                    left[view][d] = False
+            geo += _geometric_round(views, list(combinations(range(len(views)), 2)), [~x for x in left], config)
+            geo = reassign_per_view(views, geo, free, config)
+
+    tracks = tracks_known + geo
+    ids: list[int | None] = [*known_ids, *([None] * len(geo))]
+    small = [ti for ti, tr in enumerate(tracks) if len(tr) < config.min_views]
+    result = Association()
+    reasons: dict[tuple[int, int], str] = {}
+    for ti in small:  # known-id objects seen in too few views
+        for view, d in tracks[ti].items():
+            reasons[(view, d)] = f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), fewer than {config.min_views}"
+    keep = [ti for ti in range(len(tracks)) if ti not in set(small)]
+    result.tracks = [tracks[ti] for ti in keep]
+    result.track_ids = [ids[ti] for ti in keep]
+    result.centers, result.radii = _track_spheres(views, result.tracks)
+    in_track = [np.zeros(len(e), bool) for e in views.ellipses]
+    for tr in result.tracks:
+        for view, d in tr.items():
+            in_track[view][d] = True
+    for view, mask in enumerate(in_track):
+        for d in np.flatnonzero(~mask):
+            result.unassigned.append((view, int(d)))
+            result.unassigned_reason.append(reasons.get((view, int(d)), "no consistent detection of the same object in another view"))
+    return result

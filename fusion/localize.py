@@ -1,0 +1,314 @@
+"""``localize``: locate ellipsoidal objects in 3D from posed images (DESIGN.md, "The commands users run").
+
+::
+
+    localize --views DIR --poses POSES.json [--detections DETS.json] [--weights FILE]
+             [--gt GT.json] [--out DIR] [--rrd FILE] [--spawn | --serve]
+             [--refine-poses] [--min-views N] [--no-sigma]
+
+Reads the scene folder (images + poses.json; without ``--detections`` the
+shipped Ellipse R-CNN weights, or ``--weights``, detect the objects), associates
+the detections across views, initialises each object in closed form and
+refines all of them with GTSAM. Writes to ``--out`` (default ``localize_out/``):
+
+- ``detections.json``: the detections used (``ellipsoids.json`` refers into it);
+- ``ellipsoids.json``: per object ``id, center, radii, rotation, views,
+  detections ([image, index] pairs), reprojection_rms_px, covariance``, plus an
+  ``unlocalized`` list (detections that gave no object, with the reason) and,
+  with ``--refine-poses``, ``camera_to_world`` per view;
+- ``report.json`` and ``report.md`` with ``--gt`` (:mod:`fusion.report`);
+- ``ellipsoids.ply`` (one mesh, a colour per object);
+- ``recording.rrd`` (or ``--rrd FILE``): the Rerun recording; ``--spawn`` also
+  opens the native viewer, ``--serve`` serves the web viewer on localhost and
+  waits until interrupted.
+
+Exit status: 0 done (also when little could be localized: a warning, and the
+reasons in ``unlocalized``), 2 bad input (a one-line message naming the file,
+entry and field; nothing is written: every input is validated before any
+output, and every output is written to a temporary file and renamed), 1 a
+fault of its own.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import traceback
+import urllib.parse
+from pathlib import Path
+
+import numpy as np
+
+from quadric_slam.camera import Camera
+from quadric_slam.errors import InputError
+from quadric_slam.scene_io import (
+    Detection,
+    atomic_write_json,
+    atomic_write_text,
+    check_detections_match_poses,
+    image_path,
+    load_detections,
+    load_ellipsoids,
+    load_poses,
+    save_detections,
+)
+
+DEFAULT_OUT = "localize_out"
+WEB_VIEWER_PORT = 9090  # --serve: the web viewer's HTTP port; its gRPC data server listens on 127.0.0.1:9876
+PROG = "localize"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Locate ellipsoidal objects in 3D from posed images "
+                                "(Ellipse R-CNN detections fused through dual quadrics).")
+    p.add_argument("--views", required=True, help="folder holding the images named in the poses file")
+    p.add_argument("--poses", required=True, help="poses.json (native) or a nerfstudio transforms.json")
+    p.add_argument("--detections", help="detections.json to use instead of running the detector")
+    p.add_argument("--weights", help="Ellipse R-CNN weights (.safetensors) instead of the shipped ones")
+    p.add_argument("--gt", help="gt.json: ground truth, to write report.json and report.md")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
+    p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer")
+    viewer.add_argument("--serve", action="store_true", help="also serve the Rerun web viewer on localhost (Ctrl-C ends)")
+    p.add_argument("--refine-poses", action="store_true", help="refine the camera poses too (priors at the input poses)")
+    p.add_argument("--min-views", type=int, default=2, help="objects seen in fewer views are not localized (default 2, at least 2)")
+    p.add_argument("--no-sigma", action="store_true", help="ignore the detections' sigma (1 px for every ellipse parameter)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+# ----------------------------------------------------------------------------- input validation (no writes)
+
+
+def read_images(views_dir: Path, cameras: dict[str, Camera], poses_file: str) -> dict[str, np.ndarray]:
+    """Decode every view's image (RGB uint8) and check its size against the poses; InputError otherwise."""
+    import cv2
+
+    images = {}
+    for i, (name, cam) in enumerate(cameras.items()):
+        path = image_path(views_dir, name)
+        if not path.is_file():
+            raise InputError(poses_file, f"views[{i}]", "image", f"{name!r} does not exist in {views_dir}")
+        data = np.fromfile(path, dtype=np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        if img is None:
+            raise InputError(str(path), None, None, "cannot be decoded as an image")
+        h, w = img.shape[:2]
+        if (w, h) != (cam.width, cam.height):
+            raise InputError(poses_file, f"views[{i}]", "width/height",
+                             f"{name!r} is {w}x{h} pixels, the poses say {cam.width}x{cam.height}")
+        images[name] = np.ascontiguousarray(img[:, :, ::-1])
+    return images
+
+
+def check_object_ids(detections: dict[str, list[Detection]], file: str) -> None:
+    """A known object may appear at most once per view."""
+    for i, (name, dets) in enumerate(detections.items()):
+        seen: dict[int, int] = {}
+        for j, d in enumerate(dets):
+            if d.object_id is None:
+                continue
+            if d.object_id < 0:
+                raise InputError(file, f"views[{i}].detections[{j}]", "object_id", f"must be >= 0, got {d.object_id}")
+            if d.object_id in seen:
+                raise InputError(file, f"views[{i}].detections[{j}]", "object_id",
+                                 f"object {d.object_id} appears twice in {name!r} (also detections[{seen[d.object_id]}])")
+            seen[d.object_id] = j
+
+
+def check_out_dir(out: Path, rrd: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise InputError(str(out), None, None, "--out exists and is not a folder")
+    if rrd.exists() and rrd.is_dir():
+        raise InputError(str(rrd), None, None, "--rrd names a folder")
+
+
+def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool) -> dict[str, list[Detection]]:
+    """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
+    from detector.inference import EllipseDetector
+
+    det = EllipseDetector.load(weights)
+    names = list(images)
+    out: dict[str, list[Detection]] = {}
+    from tqdm import tqdm
+
+    for name in tqdm(names, desc="detecting", unit="image", file=sys.stderr, disable=not progress):
+        pred = det.predict([images[name]])[0]
+        sig = pred.get("sigmas")
+        out[name] = [Detection(ellipse=np.asarray(pred["ellipses"][k], float), score=float(pred["scores"][k]),
+                               visible_box=np.asarray(pred["visible_boxes"][k], float),
+                               sigma=None if sig is None else np.asarray(sig[k], float))
+                     for k in range(len(pred["ellipses"]))]
+    return out
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def ellipsoids_document(result, refine_poses: bool) -> dict:
+    """The ellipsoids.json object (DESIGN.md format plus ``unlocalized`` and, with --refine-poses, camera poses)."""
+    items = []
+    for o in result.objects:
+        e = o.ellipsoid
+        item = {"id": int(o.id), "center": e.center, "radii": e.radii, "rotation": e.rotation, "views": o.views,
+                "detections": [[n, int(k)] for n, k in o.detections], "reprojection_rms_px": float(o.reprojection_rms_px)}
+        if o.covariance is not None:
+            item["covariance"] = np.asarray(o.covariance, float)
+        items.append(item)
+    doc = {"units": "m", "ellipsoids": items,
+           "unlocalized": [{"detections": [[n, int(k)] for n, k in u.detections], "reason": u.reason} for u in result.unlocalized]}
+    if refine_poses:
+        doc["camera_to_world"] = {n: np.asarray(m, float) for n, m in result.camera_to_world.items()}
+    return doc
+
+
+def _gt_labels(report: dict) -> tuple[dict[int, str], dict[int, str]]:
+    est, gt = {}, {}
+    for r in report["objects"]:
+        rot = "n/a" if r["rotation_error_deg"] is None else f"{r['rotation_error_deg']:.2f} deg"
+        est[r["id"]] = f"#{r['id']}: {r['position_error_cm']:.2f} cm, {r['size_error_percent']:.1f} %, {rot}"
+        gt[r["gt_id"]] = f"GT {r['gt_id']}"
+    return est, gt
+
+
+def write_recording(path: Path, cameras, images, detections, result, gt_records, report, spawn: bool, serve: bool) -> None:
+    """The Rerun recording, saved to a temporary file and renamed (plus the viewer sinks when asked)."""
+    import rerun as rr
+
+    from quadric_slam import rerun_log
+
+    names = list(cameras)
+    if result.objects:
+        target = np.mean([o.ellipsoid.center for o in result.objects], axis=0)
+    else:
+        from fusion.association import triangulate_rays  # where the optical axes meet
+
+        target = triangulate_rays(np.stack([c.center for c in cameras.values()])[None],
+                                  np.stack([c.camera_to_world[:3, 2] for c in cameras.values()])[None])[0]
+    bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target))
+    rec = rerun_log.new_recording()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    sinks = [rr.FileSink(str(tmp))]
+    if spawn:
+        rr.spawn(connect=False)
+        sinks.append(rr.GrpcSink())
+    server = None
+    if serve:
+        server = rr.GrpcServerSink(bind_ip="127.0.0.1")
+        sinks.append(server)
+    rec.set_sinks(*sinks, default_blueprint=bp)
+    est_labels, gt_labels = _gt_labels(report) if report else ({}, {})
+    cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world)) for n, c in cameras.items()}
+    try:
+        rerun_log.log_scene(
+            rec, cams, images,
+            {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds]) for n, ds in detections.items()},
+            estimates=[o.ellipsoid for o in result.objects], estimate_ids=[o.id for o in result.objects],
+            estimate_labels=[est_labels.get(o.id, f"#{o.id}") for o in result.objects],
+            ground_truth=[r.ellipsoid for r in gt_records] if gt_records else (),
+            ground_truth_ids=[r.id for r in gt_records] if gt_records else (),
+            ground_truth_labels=[gt_labels.get(r.id, f"GT {r.id}") for r in gt_records] if gt_records else None,
+        )
+        rec.flush()
+        if server is not None:
+            rr.serve_web_viewer(web_port=WEB_VIEWER_PORT, open_browser=False, connect_to=server.uri)
+            url = f"http://localhost:{WEB_VIEWER_PORT}/?url={urllib.parse.quote(server.uri, safe='')}"
+            print(f"{PROG}: web viewer at {url} (Ctrl-C to stop)", file=sys.stderr)
+    finally:
+        if server is None:
+            rec.disconnect()
+    os.replace(tmp, path)
+    if server is not None:
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            rec.disconnect()
+
+
+def run(args: argparse.Namespace) -> int:
+    progress = not args.quiet
+    views_dir = Path(args.views)
+    out = Path(args.out)
+    rrd = Path(args.rrd) if args.rrd else out / "recording.rrd"
+    if args.min_views < 2:
+        raise InputError("--min-views", None, None, f"must be at least 2, got {args.min_views}")
+
+    # 1. validate every input before writing anything
+    cameras = load_poses(args.poses, views_dir)
+    images = read_images(views_dir, cameras, str(args.poses))
+    gt_records = load_ellipsoids(args.gt) if args.gt else None
+    check_out_dir(out, rrd)
+    if args.detections:
+        detections = load_detections(args.detections)
+        check_detections_match_poses(detections, cameras, str(args.detections))
+        check_object_ids(detections, str(args.detections))
+    else:
+        detections = run_detector(args.weights, images, progress)
+    detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
+
+    # 2. compute
+    from .pipeline import localize_detections
+    from .report import build_report, read_gt_kinds, report_markdown
+
+    t0 = time.perf_counter()
+    result = localize_detections(cameras, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
+                                 refine_poses=args.refine_poses, progress=progress)
+    t_pipeline = time.perf_counter() - t0
+    report = None
+    if gt_records is not None:
+        kinds = read_gt_kinds(args.gt, len(gt_records))
+        report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
+                              [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
+
+    # 3. write (each file atomically)
+    from quadric_slam.mesh_export import export_ellipsoids
+    from quadric_slam.rerun_log import object_colors
+
+    out.mkdir(parents=True, exist_ok=True)
+    save_detections(out / "detections.json", detections)
+    atomic_write_json(out / "ellipsoids.json", ellipsoids_document(result, args.refine_poses))
+    if report is not None:
+        atomic_write_json(out / "report.json", report)
+        atomic_write_text(out / "report.md", report_markdown(report))
+    export_ellipsoids(out / "ellipsoids.ply", [o.ellipsoid for o in result.objects], object_colors([o.id for o in result.objects]))
+    write_recording(rrd, cameras, images, detections, result, gt_records, report, args.spawn, args.serve)
+
+    for w in result.warnings:
+        print(f"{PROG}: warning: {w}", file=sys.stderr)
+    if progress:
+        msg = f"{PROG}: {len(result.objects)} objects from {result.n_detections} detections in {len(cameras)} views " \
+              f"(pipeline {t_pipeline:.2f} s, with outputs {time.perf_counter() - t0:.2f} s); wrote {out}/ellipsoids.json, {rrd}"
+        if report is not None:
+            m = report["mean"]
+            msg += (f"; mean errors {m['position_error_cm'] if m['position_error_cm'] is not None else float('nan'):.2f} cm, "
+                    f"{m['size_error_percent'] if m['size_error_percent'] is not None else float('nan'):.2f} %")
+        print(msg, file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: usage errors exit 2, --help exits 0
+        return int(exc.code or 0)
+    try:
+        return run(args)
+    except InputError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 1
+    except Exception:  # a fault of our own: say so, with the traceback
+        print(f"{PROG}: internal error (please report):", file=sys.stderr)
+        traceback.print_exc()
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

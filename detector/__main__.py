@@ -1,0 +1,119 @@
+"""``python -m detector train|detect|evaluate``.
+
+* ``train --data DIR --config CONFIG.json --out RUN_DIR [--resume] [--max-iters N] [--device cpu|cuda]``
+  (see :mod:`detector.train`; multi-GPU: ``torchrun --nproc_per_node G -m detector train ...``)
+* ``detect --images DIR --weights FILE --out DETS.json``: detections.json (DESIGN.md) for every
+  png/jpg image of a folder, in sorted name order.
+* ``evaluate --weights FILE --set SET/annotations.json --out PRED.json``: predictions on a COCO+ellipse
+  set in the COCO results form with ``ellipse`` (and ``sigma``), for ``python -m eval metrics``.
+
+Exit status: 0 done, 2 bad input (the message names the file and field, no traceback), 1 a fault.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from quadric_slam.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _detect(args: argparse.Namespace) -> int:
+    from quadric_slam.scene_io import Detection, save_detections
+
+    from .dataset import read_image_rgb
+    from .inference import EllipseDetector
+
+    folder = Path(args.images)
+    if not folder.is_dir():
+        raise InputError(str(folder), None, None, "no such images folder")
+    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise InputError(str(folder), None, None, f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+    det = EllipseDetector.load(args.weights, args.device)
+    out: dict[str, list[Detection]] = {}
+    for start in range(0, len(paths), args.batch_size):
+        chunk = paths[start:start + args.batch_size]
+        preds = det.predict([read_image_rgb(p) for p in chunk], batch_size=args.batch_size,
+                            score_thresh=args.score_thresh)
+        for p, pred in zip(chunk, preds):
+            sig = pred["sigmas"]
+            out[p.name] = [Detection(ellipse=pred["ellipses"][k], score=float(pred["scores"][k]),
+                                     visible_box=pred["visible_boxes"][k],
+                                     sigma=None if sig is None else sig[k])
+                           for k in range(len(pred["scores"]))]
+    save_detections(args.out, out)
+    n = sum(len(v) for v in out.values())
+    print(f"{n} detections in {len(out)} images -> {args.out}")
+    return 0
+
+
+def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None) -> list[dict]:
+    """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``, ``sigma``)."""
+    from .dataset import read_ellipse_coco, read_image_rgb
+
+    records = read_ellipse_coco(annotations)
+    results: list[dict] = []
+    for start in range(0, len(records), batch_size):
+        chunk = records[start:start + batch_size]
+        preds = det.predict([read_image_rgb(r.path) for r in chunk], batch_size=batch_size, score_thresh=score_thresh)
+        for rec, pred in zip(chunk, preds):
+            for k in range(len(pred["scores"])):
+                x0, y0, x1, y1 = (float(v) for v in pred["visible_boxes"][k])
+                item = {"image_id": rec.image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+                        "score": float(pred["scores"][k]), "ellipse": [float(v) for v in pred["ellipses"][k]]}
+                if pred["sigmas"] is not None:
+                    item["sigma"] = [float(v) for v in pred["sigmas"][k]]
+                results.append(item)
+    return results
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from quadric_slam.scene_io import atomic_write_json
+
+    from .inference import EllipseDetector
+
+    det = EllipseDetector.load(args.weights, args.device)
+    results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh)
+    atomic_write_json(args.out, results)
+    print(f"{len(results)} predictions -> {args.out}  (score with: python -m eval metrics --gt {args.set} --pred {args.out})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .train import add_arguments
+
+    ap = argparse.ArgumentParser(prog="python -m detector", description="Ellipse R-CNN: train, detect, evaluate")
+    sub = ap.add_subparsers(dest="command", required=True)
+    add_arguments(sub.add_parser("train", help="train (or resume) a model"))
+    d = sub.add_parser("detect", help="detect ellipses in a folder of images -> detections.json")
+    d.add_argument("--images", required=True, help="folder of png/jpg images")
+    d.add_argument("--out", required=True, help="detections.json to write")
+    e = sub.add_parser("evaluate", help="predict on a COCO+ellipse set -> COCO results with ellipse")
+    e.add_argument("--set", required=True, help="annotations.json of the set")
+    e.add_argument("--out", required=True, help="predictions JSON to write")
+    for p in (d, e):
+        p.add_argument("--weights", default=None, help="weights .safetensors (its .json beside it); default: shipped fruit weights")
+        p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+        p.add_argument("--batch-size", type=int, default=8)
+        p.add_argument("--score-thresh", type=float, default=None)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "train":
+            from .train import run_from_args
+
+            return run_from_args(args)
+        return _detect(args) if args.command == "detect" else _evaluate(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,257 @@
+"""Reader of the 2D training / test sets: COCO JSON plus one ``ellipse`` per annotation.
+
+Format (DESIGN.md): ``images`` (``id``, ``file_name`` relative to the folder of
+the annotations file, ``width``, ``height``), ``annotations`` (``image_id``,
+``bbox`` = the *visible* part ``[x, y, w, h]``, ``ellipse`` = the whole object
+``[cx, cy, a, b, theta]``, optional ``visibility`` r_o and ``segmentation``
+= the visible mask as COCO RLE, compressed or not, or polygons), ``categories``.
+Every object is of the one foreground class (label 1). Images without
+annotations are allowed (pure background).
+
+Boxes are converted to ``[x0, y0, x1, y1] = [x, y, x + w, y + h]`` pixels.
+Ellipses are normalised (``a >= b``, theta wrapped). A malformed file raises
+:class:`quadric_slam.errors.InputError` naming the file, the entry
+(``images[3]``, ``annotations[17]``) and the field.
+
+:class:`EllipseDetectionDataset` turns records into model inputs: an image
+tensor ``(3, H, W)`` float in ``[0, 1]`` resized so its longer side is
+``image_size``, and a target dict (``boxes`` (N, 4) float32 visible boxes,
+``labels`` (N,) int64 ones, ``ellipses`` (N, 5) float32), optionally with the
+random augmentation of :mod:`detector.augment`. Decoded images are cached in
+memory as uint8 (128 x 128 x 3 = 48 KiB each), so PNGs are decoded once.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from quadric_slam.ellipse import normalize_ellipses
+from quadric_slam.errors import GeometryError, InputError
+
+from .augment import AugmentParams, Sample, augment_sample
+
+
+@dataclass
+class ImageRecord:
+    """One image of a set and its objects (pixels, radians)."""
+
+    image_id: int
+    file_name: str
+    path: Path
+    width: int
+    height: int
+    boxes: np.ndarray  # (N, 4) visible boxes [x0, y0, x1, y1]
+    ellipses: np.ndarray  # (N, 5) whole objects
+    visibility: np.ndarray  # (N,) visible fraction r_o (NaN where not given)
+    segmentations: list = field(default_factory=list)  # per object: COCO segmentation or None
+    annotation_ids: list = field(default_factory=list)
+
+    @property
+    def has_masks(self) -> bool:
+        return len(self.segmentations) > 0 and all(s is not None for s in self.segmentations)
+
+    def decode_masks(self) -> np.ndarray | None:
+        """Visible masks ``(N, H, W)`` bool from the segmentations, or None when any is missing."""
+        if not self.has_masks:
+            return None
+        from pycocotools import mask as mask_utils
+
+        rles = []
+        for seg in self.segmentations:
+            if isinstance(seg, list) or isinstance(seg.get("counts"), list):
+                r = mask_utils.frPyObjects(seg, self.height, self.width)
+                rles.append(mask_utils.merge(r) if isinstance(r, list) else r)
+            else:
+                rle = dict(seg)
+                if isinstance(rle["counts"], str):
+                    rle["counts"] = rle["counts"].encode("ascii")
+                rles.append(rle)
+        return np.moveaxis(mask_utils.decode(rles), -1, 0).astype(bool)  # (H, W, N) -> (N, H, W)
+
+
+def _number(value, file: str, entry: str, fld: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(file, entry, fld, f"expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _numbers(value, n: int, file: str, entry: str, fld: str) -> list[float]:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise InputError(file, entry, fld, f"expected a list of {n} numbers, got {value!r}")
+    return [_number(v, file, entry, f"{fld}[{i}]") for i, v in enumerate(value)]
+
+
+def _check_segmentation(seg, file: str, entry: str, width: int, height: int):
+    if seg is None or seg == [] or seg == {}:
+        return None
+    if isinstance(seg, list):  # polygons
+        if not all(isinstance(p, list) and len(p) >= 6 and len(p) % 2 == 0 for p in seg):
+            raise InputError(file, entry, "segmentation", "polygons must be lists of >= 3 (x, y) pairs")
+        return seg
+    if not isinstance(seg, dict) or "counts" not in seg or "size" not in seg:
+        raise InputError(file, entry, "segmentation", "expected COCO RLE {size, counts} or polygons")
+    size = seg["size"]
+    if not (isinstance(size, list) and len(size) == 2 and list(size) == [height, width]):
+        raise InputError(file, entry, "segmentation.size", f"expected [{height}, {width}] (the image's [h, w]), got {size!r}")
+    if not isinstance(seg["counts"], (str, list)):
+        raise InputError(file, entry, "segmentation.counts", "expected an RLE string or a list of run lengths")
+    return seg
+
+
+def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True) -> list[ImageRecord]:
+    """Read and validate a COCO+ellipse annotations file; records in the file's image order.
+
+    ``check_images`` also checks that every image file exists. Raises :class:`InputError`.
+    """
+    path = Path(annotations_path)
+    file = str(path)
+    if not path.is_file():
+        raise InputError(file, None, None, "no such annotations file")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(file, None, None, f"not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(file, None, None, "expected a JSON object with 'images' and 'annotations'")
+    for key in ("images", "annotations"):
+        if not isinstance(data.get(key), list):
+            raise InputError(file, None, key, "missing or not a list")
+    root = path.parent
+    records: list[ImageRecord] = []
+    by_id: dict[int, int] = {}
+    for i, im in enumerate(data["images"]):
+        entry = f"images[{i}]"
+        if not isinstance(im, dict):
+            raise InputError(file, entry, None, "expected an object")
+        for key in ("id", "file_name", "width", "height"):
+            if key not in im:
+                raise InputError(file, entry, key, "missing")
+        if isinstance(im["id"], bool) or not isinstance(im["id"], int):
+            raise InputError(file, entry, "id", f"expected an integer, got {im['id']!r}")
+        if im["id"] in by_id:
+            raise InputError(file, entry, "id", f"duplicate image id {im['id']}")
+        name = im["file_name"]
+        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
+            raise InputError(file, entry, "file_name", f"expected a relative path inside {root}, got {name!r}")
+        for key in ("width", "height"):
+            if isinstance(im[key], bool) or not isinstance(im[key], int) or im[key] <= 0:
+                raise InputError(file, entry, key, f"expected a positive integer, got {im[key]!r}")
+        ipath = root / name
+        if check_images and not ipath.is_file():
+            raise InputError(file, entry, "file_name", f"image file not found: {ipath}")
+        by_id[im["id"]] = len(records)
+        records.append(ImageRecord(im["id"], name, ipath, im["width"], im["height"],
+                                   np.zeros((0, 4)), np.zeros((0, 5)), np.zeros(0), [], []))
+    per_image: list[list] = [[] for _ in records]
+    for j, ann in enumerate(data["annotations"]):
+        entry = f"annotations[{j}]"
+        if not isinstance(ann, dict):
+            raise InputError(file, entry, None, "expected an object")
+        for key in ("image_id", "bbox", "ellipse"):
+            if key not in ann:
+                raise InputError(file, entry, key, "missing")
+        if ann["image_id"] not in by_id:
+            raise InputError(file, entry, "image_id", f"no image with id {ann['image_id']!r}")
+        rec = records[by_id[ann["image_id"]]]
+        x, y, w, h = _numbers(ann["bbox"], 4, file, entry, "bbox")
+        if w <= 0 or h <= 0:
+            raise InputError(file, entry, "bbox", f"width and height must be positive, got {ann['bbox']!r}")
+        ell = _numbers(ann["ellipse"], 5, file, entry, "ellipse")
+        try:
+            ell = normalize_ellipses(np.array(ell))
+        except GeometryError as exc:
+            raise InputError(file, entry, "ellipse", str(exc)) from None
+        vis = _number(ann["visibility"], file, entry, "visibility") if "visibility" in ann else math.nan
+        if not math.isnan(vis) and not 0.0 <= vis <= 1.0:
+            raise InputError(file, entry, "visibility", f"expected a fraction in [0, 1], got {vis}")
+        seg = _check_segmentation(ann.get("segmentation"), file, entry, rec.width, rec.height)
+        per_image[by_id[ann["image_id"]]].append(([x, y, x + w, y + h], ell, vis, seg, ann.get("id", j)))
+    for rec, anns in zip(records, per_image):
+        if anns:
+            rec.boxes = np.array([a[0] for a in anns], float)
+            rec.ellipses = np.array([a[1] for a in anns], float)
+            rec.visibility = np.array([a[2] for a in anns], float)
+            rec.segmentations = [a[3] for a in anns]
+            rec.annotation_ids = [a[4] for a in anns]
+    return records
+
+
+def read_image_rgb(path: str | Path) -> np.ndarray:
+    """Read an image file as ``(H, W, 3)`` uint8 RGB; :class:`InputError` when unreadable."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(str(path), None, None, "cannot read the image (missing, or not an image)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def image_to_tensor(image: np.ndarray) -> torch.Tensor:
+    """``(H, W, 3)`` uint8 -> ``(3, H, W)`` float32 in ``[0, 1]``."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+
+class EllipseDetectionDataset(torch.utils.data.Dataset):
+    """Model inputs from a COCO+ellipse set; ``dataset[i]`` is the un-augmented sample.
+
+    ``sample(i, epoch)`` gives the augmented sample whose randomness is seeded by
+    ``(seed, epoch, i)`` alone (so any worker, order or resume reproduces it).
+    """
+
+    def __init__(self, annotations_path: str | Path, image_size: int = 128,
+                 augment: AugmentParams | None = None, seed: int = 0, cache_images: bool = True,
+                 records: list[ImageRecord] | None = None):
+        self.annotations_path = Path(annotations_path)
+        self.records = records if records is not None else read_ellipse_coco(self.annotations_path)
+        self.image_size = int(image_size)
+        self.augment = augment
+        self.seed = int(seed)
+        self.cache_images = cache_images
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def image(self, i: int) -> np.ndarray:
+        """The decoded uint8 RGB image of record ``i`` (cached)."""
+        img = self._cache.get(i)
+        if img is None:
+            rec = self.records[i]
+            img = read_image_rgb(rec.path)
+            if img.shape[:2] != (rec.height, rec.width):
+                raise InputError(str(self.annotations_path), f"images[{i}]", "width/height",
+                                 f"{rec.file_name} is {img.shape[1]}x{img.shape[0]}, the file says {rec.width}x{rec.height}")
+            if self.cache_images:
+                self._cache[i] = img
+        return img
+
+    def raw_sample(self, i: int) -> Sample:
+        rec = self.records[i]
+        return Sample(self.image(i), rec.boxes, rec.ellipses, rec.decode_masks())
+
+    def sample(self, i: int, epoch: int = 0, augment: bool = True) -> tuple[torch.Tensor, dict]:
+        """Image tensor and target of record ``i``, augmented when ``augment`` and the dataset has params."""
+        rng = np.random.default_rng([self.seed, int(epoch), int(i)])
+        params = self.augment if augment else None
+        raw = self.raw_sample(i)
+        if params is None and raw.masks is not None:
+            raw.masks = None  # un-augmented: the annotated boxes are kept (only resized)
+        out, _ = augment_sample(raw, rng, self.image_size, params)
+        return image_to_tensor(out.image), make_target(out.boxes, out.ellipses)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, dict]:
+        return self.sample(i, 0, augment=False)
+
+
+def make_target(boxes: np.ndarray, ellipses: np.ndarray) -> dict:
+    """The model's target dict: ``boxes`` (N, 4) float32, ``labels`` (N,) int64 ones, ``ellipses`` (N, 5)."""
+    n = len(boxes)
+    return {
+        "boxes": torch.as_tensor(np.asarray(boxes, np.float32).reshape(n, 4)),
+        "labels": torch.ones(n, dtype=torch.int64),
+        "ellipses": torch.as_tensor(np.asarray(ellipses, np.float32).reshape(n, 5)),
+    }

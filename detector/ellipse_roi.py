@@ -1,0 +1,105 @@
+"""Feature regions of the ellipse stage (Sec. IV-A, IV-C): RoIAlign over the extended square Q
+with zero padding outside the (refined) visible box, and the occlusion-pattern targets in Q.
+
+A square Q of side ``Q_l`` sampled at ``n x n`` cells has cell size ``r = Q_l / n`` (the
+resizing factor of Sec. IV-C); cell ``(i, j)`` (row i, column j) covers
+``[Q_x0 + j r, Q_x0 + (j+1) r) x [Q_y0 + i r, Q_y0 + (i+1) r)`` in pixels, exactly the bins of
+torchvision's RoIAlign over Q.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.ops import MultiScaleRoIAlign
+
+from .ellipse_coder import boxes_to_squares, squares_to_boxes
+
+
+def extended_square_boxes(boxes: Tensor) -> Tensor:
+    """The extended squares Q of boxes ``(N, 4)`` xyxy, as boxes ``(N, 4)`` xyxy (pixels)."""
+    return squares_to_boxes(boxes_to_squares(boxes))
+
+
+def visible_cell_mask(boxes: Tensor, square_boxes: Tensor, n: int) -> Tensor:
+    """Cells of the ``n x n`` grid over Q that the visible box covers (``(N, n, n)`` bool).
+
+    Sec. IV-C: the limits of the smallest cell rectangle enclosing the resized visible region are
+    ``floor`` of its start and ``ceil`` of its end in grid units (the paper's
+    ``floor(-w / 2r)``, ``ceil(w / 2r)`` about the centre), so partially covered cells are kept;
+    everything else in Q is zero-padded.
+    """
+    r = (square_boxes[:, 2] - square_boxes[:, 0]).clamp(min=1e-6) / n
+    gx0 = torch.floor((boxes[:, 0] - square_boxes[:, 0]) / r)
+    gx1 = torch.ceil((boxes[:, 2] - square_boxes[:, 0]) / r)
+    gy0 = torch.floor((boxes[:, 1] - square_boxes[:, 1]) / r)
+    gy1 = torch.ceil((boxes[:, 3] - square_boxes[:, 1]) / r)
+    idx = torch.arange(n, device=boxes.device, dtype=boxes.dtype)
+    cols = (idx[None, :] >= gx0[:, None]) & (idx[None, :] < gx1[:, None])
+    rows = (idx[None, :] >= gy0[:, None]) & (idx[None, :] < gy1[:, None])
+    return rows[:, :, None] & cols[:, None, :]
+
+
+def cell_centres(square_boxes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """Pixel coordinates ``(x, y)``, each ``(N, n, n)``, of the cell centres of the grid over Q."""
+    r = (square_boxes[:, 2] - square_boxes[:, 0]) / n
+    t = torch.arange(n, device=square_boxes.device, dtype=square_boxes.dtype) + 0.5
+    xs = square_boxes[:, 0, None] + r[:, None] * t[None, :]
+    ys = square_boxes[:, 1, None] + r[:, None] * t[None, :]
+    return xs[:, None, :].expand(-1, n, n), ys[:, :, None].expand(-1, n, n)
+
+
+def visible_ellipse_targets(ellipses: Tensor, boxes: Tensor, square_boxes: Tensor, n: int) -> Tensor:
+    """GT occlusion pattern (Sec. IV-D): the whole GT ellipse rasterised on Q's ``n x n`` cells
+    (cell centre inside the ellipse), cropped to the visible region ``boxes`` (cell centre inside
+    the box). ``(N, n, n)`` float in {0, 1}. Vectorised over N.
+    """
+    x, y = cell_centres(square_boxes, n)
+    e = ellipses[:, :, None, None]
+    dx, dy = x - e[:, 0], y - e[:, 1]
+    c, s = torch.cos(e[:, 4]), torch.sin(e[:, 4])
+    u = (dx * c + dy * s) / e[:, 2]
+    v = (-dx * s + dy * c) / e[:, 3]
+    inside_ellipse = u * u + v * v <= 1.0
+    bx = boxes[:, :, None, None]
+    inside_box = (x >= bx[:, 0]) & (x <= bx[:, 2]) & (y >= bx[:, 1]) & (y <= bx[:, 3])
+    return (inside_ellipse & inside_box).to(ellipses.dtype)
+
+
+class SquareRoIAlign(nn.Module):
+    """RoIAlign over the extended squares Q at several output sizes (e.g. 14 and 7), with zero
+    padding of the cells outside the visible boxes when ``zero_padding``.
+
+    The FPN level is chosen per square by torchvision's level mapper (from the square's size).
+    Only the largest size is sampled by RoIAlign, with ``sampling_ratio`` (default 1) samples per
+    bin side; a smaller size that divides it is the average pooling of the unpadded large map,
+    which *is* RoIAlign at that size with proportionally more samples per bin (RoIAlign averages
+    its samples per bin): 14x14 at 1 sample and 7x7 at 2x2 samples (torchvision's usual), for a
+    quarter of the cost (RoIAlign's CPU backward is single-threaded and dominated training).
+    Each size is then zero-padded on its own grid.
+    """
+
+    def __init__(self, featmap_names: list[str], output_sizes: tuple[int, ...], zero_padding: bool,
+                 sampling_ratio: int = 1):
+        super().__init__()
+        self.output_sizes = tuple(int(s) for s in output_sizes)
+        big = max(self.output_sizes)
+        if any(big % s for s in self.output_sizes):
+            raise ValueError(f"ellipse RoI sizes must divide the largest one, got {self.output_sizes}")
+        self.zero_padding = zero_padding
+        self.pool = MultiScaleRoIAlign(featmap_names, big, sampling_ratio)
+
+    def forward(self, features: dict[str, Tensor], boxes: list[Tensor],
+                image_shapes: list[tuple[int, int]]) -> tuple[list[Tensor], Tensor]:
+        """Features ``(N, C, n, n)`` per output size for the visible boxes (concatenated over
+        images), and the squares as boxes ``(N, 4)``."""
+        squares = [extended_square_boxes(b) for b in boxes]
+        full = self.pool(features, squares, image_shapes)
+        big = full.shape[-1]
+        out = [full if n == big else F.avg_pool2d(full, big // n) for n in self.output_sizes]
+        all_boxes = torch.cat(boxes)
+        all_squares = torch.cat(squares)
+        if self.zero_padding:
+            out = [f * visible_cell_mask(all_boxes, all_squares, n)[:, None].to(f.dtype)
+                   for f, n in zip(out, self.output_sizes)]
+        return out, all_squares

@@ -1,0 +1,157 @@
+"""Heads of Ellipse R-CNN (Sec. IV-C, IV-D, Fig. 8): feature-region refinement (box head), the
+U-Net occlusion-pattern head, the ellipse regressor MLP (f_e and the six offsets, plus the
+Laplace scales), visible-part attention (w_r, f_o = w_r * f_r -> f_c), the DeepParts+ variant
+and the classifier on ``[f_c, f_e]``.
+
+Fig. 8 is missing from the paper source; what the text implies, with our sizes chosen for the
+CPU budget: BatchNorm + ReLU after every layer except the outputs; the U-Net takes the refined
+14x14 features and joins the refined 7x7 features at its 7x7 level; its 3x3 bottleneck is the
+latent f_l; the decoder predicts the visible-ellipse shape at 14x14.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models.detection.faster_rcnn import TwoMLPHead
+
+from .config import ModelConfig
+
+
+def conv_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def linear_bn_relu(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, cout, bias=False), nn.BatchNorm1d(cout), nn.ReLU(inplace=True))
+
+
+class RefinementBoxHead(nn.Module):
+    """Feature-region refinement (Sec. IV-C): TwoMLPHead over the proposal's 7x7 RoI and a
+    class-specific box-delta output (torchvision's box coder), giving the refined visible box."""
+
+    def __init__(self, in_channels: int, roi_size: int, representation_size: int, num_classes: int):
+        super().__init__()
+        self.mlp = TwoMLPHead(in_channels * roi_size * roi_size, representation_size)
+        self.bbox_pred = nn.Linear(representation_size, num_classes * 4)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.bbox_pred(self.mlp(x))
+
+
+class OcclusionUNet(nn.Module):
+    """U-Net over the refined features (Sec. IV-D), lean for the CPU budget.
+
+    1x1 reductions of the 14x14 and 7x7 RoIs; encoder 14x14 -> 7x7 (joined by the reduced 7x7
+    RoI) -> 3x3 bottleneck = the latent f_l; decoder (when ``with_decoder``) with skip
+    connections back to a 14x14 logit map of the visible ellipse shape in Q. Without the decoder
+    it is the plain encoder used by the ablations without the occlusion head (same regressor
+    capacity, no L_occl).
+    """
+
+    def __init__(self, in_channels: int, with_decoder: bool, c1: int = 16, c2: int = 32, c3: int = 32):
+        super().__init__()
+        self.reduce14 = conv_bn_relu(in_channels, c1, k=1)
+        self.reduce7 = conv_bn_relu(in_channels, c1, k=1)
+        self.enc1 = conv_bn_relu(c1, c1)  # 14x14
+        self.enc2 = conv_bn_relu(2 * c1, c2)  # 7x7
+        self.bottleneck = conv_bn_relu(c2, c3)  # 3x3
+        self.with_decoder = with_decoder
+        self.latent_dim = c3 * 9
+        if with_decoder:
+            self.dec2 = conv_bn_relu(c3 + c2, c1)  # 7x7
+            self.dec1 = conv_bn_relu(c1 + c1, c1 // 2)  # 14x14
+            self.mask_logits = nn.Conv2d(c1 // 2, 1, 1)
+
+    def forward(self, f14: Tensor, f7: Tensor) -> tuple[Tensor, Tensor | None]:
+        e1 = self.enc1(self.reduce14(f14))
+        e2 = self.enc2(torch.cat([F.max_pool2d(e1, 2), self.reduce7(f7)], dim=1))
+        z = self.bottleneck(F.max_pool2d(e2, 2))
+        latent = z.flatten(1)
+        if not self.with_decoder:
+            return latent, None
+        d2 = self.dec2(torch.cat([F.interpolate(z, size=e2.shape[-2:], mode="nearest"), e2], dim=1))
+        d1 = self.dec1(torch.cat([F.interpolate(d2, size=e1.shape[-2:], mode="nearest"), e1], dim=1))
+        return latent, self.mask_logits(d1)[:, 0]
+
+
+class DeepPartsScorer(nn.Module):
+    """DeepParts+ (ablation): ``P`` learned occlusion patterns (soft masks over the 7x7 region);
+    each pattern pools the region features into a part feature scored by its own linear part
+    detector; an MLP over the ``P`` part scores gives f_c."""
+
+    def __init__(self, channels: int, size: int, patterns: int, out_dim: int):
+        super().__init__()
+        self.pattern_logits = nn.Parameter(torch.randn(patterns, size, size) * 0.5)
+        self.part_weight = nn.Parameter(torch.randn(patterns, channels) * channels ** -0.5)
+        self.part_bias = nn.Parameter(torch.zeros(patterns))
+        self.mlp = nn.Sequential(linear_bn_relu(patterns, out_dim), linear_bn_relu(out_dim, out_dim))
+
+    def forward(self, f: Tensor) -> Tensor:
+        w = torch.sigmoid(self.pattern_logits)
+        w = w / w.sum(dim=(1, 2), keepdim=True)
+        parts = torch.einsum("nchw,phw->npc", f, w)
+        scores = (parts * self.part_weight).sum(-1) + self.part_bias
+        return self.mlp(scores)
+
+
+class EllipseHead(nn.Module):
+    """The ellipse stage on the refined (zero-padded) RoIs over Q.
+
+    forward(f14, f7) -> dict with ``class_logits`` (N, num_classes), ``offsets`` (N, 6) (Eq. 7
+    order dx, dy, da, db, ds, dTheta), ``laplace_scales`` (N, 6) when ``predict_sigma`` and
+    ``mask_logits`` (N, 14, 14) when ``occlusion_head``. f_r is the refined 7x7 feature map.
+    """
+
+    def __init__(self, config: ModelConfig, channels: int):
+        super().__init__()
+        self.config = config
+        rep = config.representation_size
+        size7 = config.ellipse_roi_sizes[1]
+        self.unet = OcclusionUNet(channels, with_decoder=config.occlusion_head)
+        latent = self.unet.latent_dim
+        # ellipse regressor: f_l -> f_e -> offsets
+        self.ellipse_mlp = nn.Sequential(linear_bn_relu(latent, rep), linear_bn_relu(rep, rep))
+        self.offsets = nn.Linear(rep, 6)
+        self.log_scales = nn.Linear(rep, 6) if config.predict_sigma else None
+        # visible-part attention w_r: from f_l (learned partial visibility) with the occlusion
+        # head, from the squeezed f_r (SENet+) without it
+        if config.attention:
+            att_in = latent if config.occlusion_head else channels
+            self.attention = nn.Sequential(linear_bn_relu(att_in, max(channels // 4, 8)),
+                                           nn.Linear(max(channels // 4, 8), channels))
+        else:
+            self.attention = None
+        if config.deepparts_patterns > 0:
+            self.fc_head = DeepPartsScorer(channels, size7, config.deepparts_patterns, rep)
+        else:
+            # f_o -> f_c: a 1x1 channel reduction, then an MLP layer
+            self.fc_head = nn.Sequential(conv_bn_relu(channels, 16, k=1), nn.Flatten(1),
+                                         linear_bn_relu(16 * size7 * size7, rep))
+        cls_in = 2 * rep if config.concat_ellipse_features else rep
+        self.cls_score = nn.Linear(cls_in, config.num_classes)
+        nn.init.normal_(self.offsets.weight, std=0.001)
+        nn.init.zeros_(self.offsets.bias)
+        if self.log_scales is not None:
+            nn.init.normal_(self.log_scales.weight, std=0.001)
+            nn.init.constant_(self.log_scales.bias, -2.0)
+
+    def forward(self, f14: Tensor, f7: Tensor) -> dict[str, Tensor]:
+        latent, mask_logits = self.unet(f14, f7)
+        f_e = self.ellipse_mlp(latent)
+        out = {"offsets": self.offsets(f_e)}
+        if self.log_scales is not None:
+            out["laplace_scales"] = torch.exp(self.log_scales(f_e).clamp(-8.0, 5.0))
+        if mask_logits is not None:
+            out["mask_logits"] = mask_logits
+        f_r = f7
+        if self.attention is not None:
+            att_in = latent if self.config.occlusion_head else f_r.mean(dim=(2, 3))
+            w_r = torch.sigmoid(self.attention(att_in))
+            f_o = w_r[:, :, None, None] * f_r  # channel-wise re-weighting
+        else:
+            f_o = f_r
+        f_c = self.fc_head(f_o)
+        cls_in = torch.cat([f_c, f_e], dim=1) if self.config.concat_ellipse_features else f_c
+        out["class_logits"] = self.cls_score(cls_in)
+        return out

@@ -1,0 +1,44 @@
+"""Losses of the ellipse stage (Eq. 9-11 and the training objective, Sec. IV-D).
+
+All are normalised like torchvision's ``fastrcnn_loss``: summed over the positive RoIs and divided
+by the number N of sampled RoIs (the paper's ``1/N sum_i p*_i (...)``), except L_occl, the
+average binary cross-entropy over the cells of the positive RoIs.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .ellipse_coder import angle_residual
+
+# smooth-L1 transition, the same as torchvision's box-regression loss
+SMOOTH_L1_BETA = 1.0 / 9.0
+
+
+def ellipse_offset_residuals(pred: Tensor, target: Tensor) -> Tensor:
+    """``delta - delta*`` per offset ``(P, K)``; the last (``delta_Theta``) is ``rho / pi`` (Eq. 10)."""
+    return torch.cat([pred[:, :-1] - target[:, :-1], angle_residual(pred[:, -1:], target[:, -1:])], dim=1)
+
+
+def ellipse_regression_loss(pred: Tensor, target: Tensor, num_sampled: int) -> Tensor:
+    """L_e (Eq. 9): smooth L1 on the offset residuals of the positives, ``/ num_sampled``."""
+    r = ellipse_offset_residuals(pred, target)
+    return F.smooth_l1_loss(r, torch.zeros_like(r), beta=SMOOTH_L1_BETA, reduction="sum") / max(num_sampled, 1)
+
+
+def laplace_nll_loss(residuals: Tensor, scales: Tensor, num_sampled: int) -> Tensor:
+    """Laplace negative log-likelihood ``|d| / b + log b`` per offset (beyond the paper).
+
+    The residuals are detached: this loss trains only the scales ``b``; the offsets keep the
+    paper's smooth-L1 objective.
+    """
+    nll = residuals.detach().abs() / scales + torch.log(scales)
+    return nll.sum() / max(num_sampled, 1)
+
+
+def occlusion_loss(mask_logits: Tensor, mask_targets: Tensor) -> Tensor:
+    """L_occl: average binary cross-entropy over the cells of the positive RoIs (0 when none)."""
+    if mask_logits.numel() == 0:
+        return mask_logits.sum() * 0.0
+    return F.binary_cross_entropy_with_logits(mask_logits, mask_targets)

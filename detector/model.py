@@ -1,0 +1,239 @@
+"""Ellipse R-CNN (the paper's Sec. IV) built from torchvision's R-CNN parts.
+
+Pipeline: GeneralizedRCNNTransform (resize so the longer side is ``image_size``, fixed ImageNet
+normalisation) -> ResNet + FPN (random init) -> RPN trained on the *visible* boxes -> RoIHeads
+sampling -> box head on the proposals' 7x7 RoIs = feature-region refinement (refined visible
+box) -> extended square Q around the refined box (the proposal with ``refine_region=False``)
+-> RoIAlign over Q at 14x14 and 7x7 with zero padding outside the visible box -> EllipseHead
+(U-Net occlusion head, ellipse regressor, attention, classifier on [f_c, f_e]).
+
+The classifier of the ellipse stage gives the detection score (the paper: classification on the
+refined region); the box head only regresses the refinement. At inference, NMS
+(``torchvision.ops.batched_nms``) runs on the refined visible boxes, "the same strategy for NMS
+... applied to the predicted regions", and each kept region carries its ellipse.
+
+One object class (``num_classes == 2``: background + object), as in all the paper's datasets.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models import resnet
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import BackboneWithFPN
+from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
+from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
+from torchvision.ops import MultiScaleRoIAlign, batched_nms, clip_boxes_to_image
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+
+from .config import ModelConfig
+from .ellipse_coder import boxes_to_squares, decode_ellipses, encode_ellipses, offset_sigmas_to_ellipse_sigmas
+from .ellipse_roi import SquareRoIAlign, visible_ellipse_targets
+from .heads import EllipseHead, RefinementBoxHead
+from .losses import ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss, occlusion_loss
+
+IMAGE_MEAN = [0.485, 0.456, 0.406]
+IMAGE_STD = [0.229, 0.224, 0.225]
+MIN_BOX_SIDE = 1.0  # px; refined boxes are kept at least this wide and high
+
+
+def build_backbone(config: ModelConfig) -> tuple[BackboneWithFPN, list[str]]:
+    """ResNet (``weights=None``, trainable BatchNorm) up to ``layer{backbone_last_layer}`` + FPN
+    with ``fpn_channels`` and a max-pool level. Returns the backbone and the RoI feature names."""
+    if not hasattr(resnet, config.backbone):
+        raise ValueError(f"unknown backbone {config.backbone!r} (a torchvision resnet name)")
+    if not 1 <= config.backbone_last_layer <= 4:
+        raise ValueError(f"backbone_last_layer must be 1..4, got {config.backbone_last_layer}")
+    body = getattr(resnet, config.backbone)(weights=None, norm_layer=nn.BatchNorm2d)
+    layers = list(range(1, config.backbone_last_layer + 1))
+    stage2 = body.inplanes // 8
+    return_layers = {f"layer{k}": str(i) for i, k in enumerate(layers)}
+    in_channels = [stage2 * 2 ** (k - 1) for k in layers]
+    backbone = BackboneWithFPN(body, return_layers, in_channels, config.fpn_channels, extra_blocks=LastLevelMaxPool())
+    return backbone, [str(i) for i in range(len(layers))]
+
+
+def build_rpn(config: ModelConfig, channels: int, num_levels: int) -> RegionProposalNetwork:
+    if len(config.anchor_sizes) != num_levels:
+        raise ValueError(f"anchor_sizes needs one entry per FPN level ({num_levels}), got {len(config.anchor_sizes)}")
+    anchors = AnchorGenerator(tuple(tuple(s) for s in config.anchor_sizes),
+                              (tuple(config.anchor_aspect_ratios),) * num_levels)
+    head = RPNHead(channels, anchors.num_anchors_per_location()[0])
+    return RegionProposalNetwork(
+        anchors, head, fg_iou_thresh=0.7, bg_iou_thresh=0.3,
+        batch_size_per_image=config.rpn_batch_size_per_image, positive_fraction=0.5,
+        pre_nms_top_n=dict(training=config.rpn_pre_nms_top_n_train, testing=config.rpn_pre_nms_top_n_test),
+        post_nms_top_n=dict(training=config.rpn_post_nms_top_n_train, testing=config.rpn_post_nms_top_n_test),
+        nms_thresh=0.7)
+
+
+class EllipseRoIHeads(RoIHeads):
+    """torchvision RoIHeads (sampling, box coder, fastrcnn_loss) extended by the ellipse stage."""
+
+    def __init__(self, config: ModelConfig, channels: int, featmap_names: list[str]):
+        box_pool = MultiScaleRoIAlign(featmap_names, config.box_roi_size, 2)
+        box_head = RefinementBoxHead(channels, config.box_roi_size, config.representation_size, config.num_classes)
+        super().__init__(box_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
+                         batch_size_per_image=config.box_batch_size_per_image, positive_fraction=0.25,
+                         bbox_reg_weights=None, score_thresh=config.score_thresh, nms_thresh=config.nms_thresh,
+                         detections_per_img=config.detections_per_img)
+        self.config = config
+        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding)
+        self.ellipse_head = EllipseHead(config, channels)
+
+    def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
+                      image_shapes: list[tuple[int, int]]) -> list[Tensor]:
+        """The refined visible boxes (class 1 deltas on the proposals), clipped, detached."""
+        boxes = self.box_coder.decode(box_regression.detach(), proposals)[:, 1]
+        out = []
+        for b, shape in zip(boxes.split([len(p) for p in proposals]), image_shapes):
+            b = clip_boxes_to_image(b, shape)
+            x1 = torch.maximum(b[:, 2], b[:, 0] + MIN_BOX_SIDE)
+            y1 = torch.maximum(b[:, 3], b[:, 1] + MIN_BOX_SIDE)
+            out.append(torch.stack([b[:, 0], b[:, 1], x1, y1], dim=1))
+        return out
+
+    def forward(self, features: dict[str, Tensor], proposals: list[Tensor], image_shapes: list[tuple[int, int]],
+                targets: list[dict[str, Tensor]] | None = None):
+        if self.training:
+            proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
+        box_regression = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        refined = self.refined_boxes(box_regression, proposals, image_shapes)
+        regions = refined if self.config.refine_region else [p.detach() for p in proposals]
+        (f14, f7), squares_xyxy = self.square_pool(features, regions, image_shapes)
+        out = self.ellipse_head(f14, f7)
+        all_regions = torch.cat(regions)
+        squares = boxes_to_squares(all_regions)
+
+        if self.training:
+            loss_cls, loss_box = fastrcnn_loss(out["class_logits"], box_regression, labels, regression_targets)
+            labels_all = torch.cat(labels)
+            pos = torch.where(labels_all > 0)[0]
+            gt_ell = []
+            for t, idx in zip(targets, matched_idxs):
+                e = t["ellipses"].to(all_regions.dtype)
+                if e.numel() == 0:
+                    e = e.new_tensor([[0.0, 0.0, 1.0, 1.0, 0.0]])
+                gt_ell.append(e[idx])
+            gt_pos = torch.cat(gt_ell)[pos]
+            target_offsets = encode_ellipses(gt_pos, squares[pos], use_scale=True)
+            pred_offsets = out["offsets"][pos]
+            n = labels_all.numel()
+            losses = {"loss_classifier": loss_cls, "loss_box_reg": loss_box,
+                      "loss_ellipse": self.config.ellipse_loss_weight * ellipse_regression_loss(pred_offsets, target_offsets, n)}
+            if "mask_logits" in out:
+                size = self.config.ellipse_roi_sizes[0]
+                mask_t = visible_ellipse_targets(gt_pos, all_regions[pos], squares_xyxy[pos], size)
+                losses["loss_occlusion"] = self.config.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
+            if "laplace_scales" in out:
+                resid = ellipse_offset_residuals(pred_offsets, target_offsets)
+                losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n)
+            return [], losses
+        return self.postprocess(out, refined, regions, squares), {}
+
+    def postprocess(self, out: dict[str, Tensor], refined: list[Tensor], regions: list[Tensor],
+                    squares: Tensor) -> list[dict[str, Tensor]]:
+        scores = F.softmax(out["class_logits"], dim=-1)[:, 1]
+        ellipses = decode_ellipses(out["offsets"], squares)
+        sigmas = (offset_sigmas_to_ellipse_sigmas(out["offsets"], out["laplace_scales"], squares)
+                  if "laplace_scales" in out else None)
+        counts = [len(r) for r in regions]
+        results = []
+        start = 0
+        for boxes, cnt in zip(refined, counts):
+            sl = slice(start, start + cnt)
+            start += cnt
+            sc, el = scores[sl], ellipses[sl]
+            keep = torch.where(sc > self.score_thresh)[0]
+            keep = keep[batched_nms(boxes[keep], sc[keep], torch.ones_like(keep), self.nms_thresh)]
+            keep = keep[: self.detections_per_img]
+            det = {"boxes": boxes[keep], "scores": sc[keep], "ellipses": el[keep],
+                   "labels": torch.ones(len(keep), dtype=torch.int64, device=boxes.device)}
+            if sigmas is not None:
+                det["sigmas"] = sigmas[sl][keep]
+            results.append(det)
+        return results
+
+
+def _check_targets(targets: list[dict[str, Tensor]], n_images: int) -> None:
+    if len(targets) != n_images:
+        raise ValueError(f"got {len(targets)} targets for {n_images} images")
+    for i, t in enumerate(targets):
+        for key, width in (("boxes", 4), ("ellipses", 5)):
+            if key not in t:
+                raise ValueError(f"target {i}: missing {key!r}")
+            v = t[key]
+            if v.ndim != 2 or v.shape[1] != width:
+                raise ValueError(f"target {i}: {key!r} must be (N, {width}), got {tuple(v.shape)}")
+        if t["boxes"].shape[0] != t["ellipses"].shape[0]:
+            raise ValueError(f"target {i}: {t['boxes'].shape[0]} boxes but {t['ellipses'].shape[0]} ellipses")
+        b = t["boxes"]
+        if b.numel() and bool(((b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])).any()):
+            raise ValueError(f"target {i}: degenerate box (x1 <= x0 or y1 <= y0)")
+        if t["ellipses"].numel() and bool((t["ellipses"][:, 2:4] <= 0).any()):
+            raise ValueError(f"target {i}: ellipse axes must be positive")
+
+
+def _scale_ellipses(e: Tensor, rx: float, ry: float) -> Tensor:
+    """Ellipses under an image rescale by (rx, ry) (uniform up to rounding: axes by sqrt(rx ry))."""
+    r = (rx * ry) ** 0.5
+    return torch.cat([e[:, :1] * rx, e[:, 1:2] * ry, e[:, 2:4] * r, e[:, 4:]], dim=1)
+
+
+class EllipseRCNN(nn.Module):
+    """Ellipse R-CNN. ``forward(images, targets=None)``:
+
+    * training: ``images`` list of ``(3, H, W)`` float in [0, 1]; ``targets`` per image
+      ``boxes`` (N, 4) visible boxes xyxy px, ``labels`` (N,) int64 (all 1), ``ellipses`` (N, 5)
+      whole ellipses. Returns a dict of scalar losses: ``loss_objectness``, ``loss_rpn_box_reg``,
+      ``loss_classifier``, ``loss_box_reg``, ``loss_ellipse``, ``loss_occlusion`` (occlusion head)
+      and ``loss_sigma`` (``predict_sigma``); the total loss is their sum.
+    * eval: a list of dicts per image: ``boxes`` (N, 4) refined visible boxes, ``ellipses`` (N, 5)
+      normalised, ``scores`` (N,), ``labels`` (N,), ``sigmas`` (N, 5) 1-sigma in px/rad when
+      ``predict_sigma``; all in the input image's pixels.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        if config.num_classes != 2:
+            raise ValueError("Ellipse R-CNN here detects one object class: num_classes must be 2")
+        if len(config.ellipse_roi_sizes) != 2:
+            raise ValueError("ellipse_roi_sizes must be two sizes (the U-Net's 14x14 and 7x7 inputs)")
+        big, small = config.ellipse_roi_sizes
+        if big != 2 * small:
+            raise ValueError(f"ellipse_roi_sizes must be (2n, n) for the U-Net, got {config.ellipse_roi_sizes}")
+        self.config = config
+        self.transform = GeneralizedRCNNTransform(config.image_size, config.image_size, IMAGE_MEAN, IMAGE_STD)
+        self.backbone, names = build_backbone(config)
+        self.rpn = build_rpn(config, config.fpn_channels, len(names) + 1)
+        self.roi_heads = EllipseRoIHeads(config, config.fpn_channels, names)
+
+    def forward(self, images: list[Tensor], targets: list[dict[str, Tensor]] | None = None):
+        if self.training:
+            if targets is None:
+                raise ValueError("training mode needs targets")
+            _check_targets(targets, len(images))
+        original_sizes = [tuple(img.shape[-2:]) for img in images]
+        image_list, targets_t = self.transform(images, targets)
+        ratios = [(s[1] / o[1], s[0] / o[0]) for s, o in zip(image_list.image_sizes, original_sizes)]
+        if targets_t is not None:
+            for t, (rx, ry) in zip(targets_t, ratios):
+                t["ellipses"] = _scale_ellipses(t["ellipses"].to(torch.float32), rx, ry)
+        features = self.backbone(image_list.tensors)
+        proposals, rpn_losses = self.rpn(image_list, features, targets_t)
+        detections, roi_losses = self.roi_heads(features, proposals, image_list.image_sizes, targets_t)
+        if self.training:
+            return {**rpn_losses, **roi_losses}
+        detections = self.transform.postprocess(detections, image_list.image_sizes, original_sizes)
+        for d, (rx, ry) in zip(detections, ratios):
+            d["ellipses"] = _scale_ellipses(d["ellipses"], 1 / rx, 1 / ry)
+            if "sigmas" in d:
+                d["sigmas"] = _scale_ellipses(d["sigmas"], 1 / rx, 1 / ry)
+        return detections
+
+
+def build_model(config: ModelConfig) -> EllipseRCNN:
+    """Ellipse R-CNN with random initialisation (no pretrained weights are downloaded)."""
+    return EllipseRCNN(config)

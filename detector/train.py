@@ -302,7 +302,7 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
     ``stop_after`` stops at that iteration with a checkpoint, the schedule unchanged
     (resume later with ``resume=True``). On CPU ``torch.set_num_threads(os.cpu_count())``.
     """
-    from .model import build_model
+    from .baselines import build_detector
     from .weights_io import save_weights
 
     dist_info = init_distributed()
@@ -341,7 +341,7 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
         total = int(cfg.max_iters) if cfg.max_iters > 0 else int(cfg.epochs) * ipe
     val_every = cfg.val_every_iters if cfg.val_every_iters > 0 else max(1, cfg.val_every_epochs) * ipe
 
-    model = build_model(cfg.model).to(dev)
+    model = build_detector(cfg.model).to(dev)
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:

@@ -125,10 +125,13 @@ def load_state_into(model: torch.nn.Module, weights: LoadedWeights) -> None:
 
 
 def build_model_from_weights(path: str | Path, device: str | torch.device = "cpu"):
-    """``(model in eval mode on device, ModelConfig, metadata)`` from a weights file."""
-    from .model import build_model
+    """``(model in eval mode on device, ModelConfig, metadata)`` from a weights file.
+
+    Builds whichever ``config.architecture`` the weights were trained as (Ellipse R-CNN or a baseline).
+    """
+    from .baselines import build_detector
 
     weights = load_weights(path)
-    model = build_model(weights.config)
+    model = build_detector(weights.config)
     load_state_into(model, weights)
     return model.to(device).eval(), weights.config, weights.metadata

@@ -379,16 +379,10 @@ def convert_folds(fddb_root: str | Path, folds_dir: str | Path, data_dir: str | 
 
 
 def load_detector(weights: str | Path, device: str | None = None):
-    """An :class:`detector.inference.EllipseDetector` for any architecture (``detector.baselines.build_detector``)."""
-    from detector.baselines import build_detector
-    from detector.inference import EllipseDetector, resolve_device
-    from detector.weights_io import load_state_into, load_weights
+    """An :class:`detector.inference.EllipseDetector` for any architecture (the weights' config decides)."""
+    from detector.inference import EllipseDetector
 
-    loaded = load_weights(weights)
-    model = build_detector(loaded.config)
-    load_state_into(model, loaded)
-    dev = resolve_device(device)
-    return EllipseDetector(model.to(dev).eval(), loaded.config, dev, loaded.metadata, Path(weights))
+    return EllipseDetector.load(weights, device)
 
 
 def fold_metrics(items: Sequence[ImageDetections]) -> dict:

@@ -183,15 +183,9 @@ def _tiny_train_config() -> TrainConfig:
                        checkpoint_every=1000, amp=False)
 
 
-def test_cross_validation_trains_and_evaluates_a_fold(tmp_path, monkeypatch):
+def test_cross_validation_trains_and_evaluates_a_fold(tmp_path):
     """One fold end to end with Mask R-CNN+: conversion, detector.train on the nine other folds
     (1 iteration), weights, detector.inference on the fold, metrics, table."""
-    import detector.model
-    from detector.baselines import build_detector
-
-    # detector.train builds its model with detector.model.build_model; make it dispatch on
-    # config.architecture (a no-op once detector.train calls build_detector itself)
-    monkeypatch.setattr(detector.model, "build_model", build_detector)
     cfg = _tiny_train_config()
     cfg.model.architecture = "mask_rcnn_plus"
     out = tmp_path / "cv"

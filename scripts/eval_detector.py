@@ -1,0 +1,159 @@
+"""Evaluate Ellipse R-CNN weights on a COCO+ellipse test set: the paper's SOF (or SOE) table row,
+the detector's speed and the calibration of its predicted sigma.
+
+Usage::
+
+    .venv/bin/python scripts/eval_detector.py --weights W.safetensors \
+        --set data/fruit/test/annotations.json --preset sof --out results/detector_fruit
+
+Writes ``OUT.json`` (everything) and ``OUT.md`` (the row beside the paper's).
+
+* Predictions: :class:`detector.inference.EllipseDetector` on every image, in
+  batches of ``--batch-size``; ``ms_per_image`` is the time inside ``predict``
+  (resize, network, mapping back; image decoding excluded) over all images.
+* Metrics: :func:`eval.metrics.compute_metrics` with the preset's ranges
+  (``sof``: IoU 0.70:0.90, AP^Theta 45:5 step 10 deg at IoU 0.70; ``soe``: IoU
+  0.75:0.95, AP^Theta 10:2, MR^Theta 5:1 at IoU 0.75).
+* Sigma calibration: :func:`eval.detector_eval.sigma_calibration` (greedy match by
+  score at ellipse IoU >= ``--calib-iou``, default 0.7).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
+from quadric_slam.errors import InputError  # noqa: E402
+from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
+
+#: The paper's Ellipse R-CNN rows (Table SOF "tab:ue", Table SOE "tab:ellipse"), percent, keyed as compute_metrics.
+PAPER_ROWS = {
+    "sof": {"AP_star": 41.2, "AP@0.70": 83.9, "AP@0.80": 39.0, "MR_star": 63.4, "MR@0.70": 19.0, "MR@0.80": 68.5,
+            "AP_theta_star": 56.4, "APtheta@45": 76.5, "APtheta@25": 66.8},
+    "soe": {"AP_star": 51.5, "AP@0.75": 89.9, "AP@0.85": 58.9, "MR_star": 53.8, "MR@0.75": 13.3, "MR@0.85": 50.9,
+            "AP_theta_star": 52.3, "APtheta@10": 76.8, "MR_theta_star": 24.7, "MRtheta@4": 18.5},
+}
+PAPER_TABLE = {"sof": "Table SOF (tab:ue), Ellipse R-CNN row", "soe": "Table SOE (tab:ellipse), Ellipse R-CNN row"}
+
+
+def subset_set(data: dict, max_images: int | None) -> dict:
+    """The first ``max_images`` images of a parsed COCO set and their annotations (all when None)."""
+    if max_images is None:
+        return data
+    images = data["images"][:max_images]
+    ids = {im["id"] for im in images}
+    return {**data, "images": images, "annotations": [a for a in data["annotations"] if a.get("image_id") in ids]}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--weights", required=True, help="Ellipse R-CNN weights (.safetensors with its .json)")
+    p.add_argument("--set", required=True, help="COCO+ellipse annotations.json of the test set")
+    p.add_argument("--preset", choices=sorted(PAPER_ROWS), default="sof", help="the paper's ranges and row (default sof)")
+    p.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--max-images", type=int, default=None, help="only the first N images (smoke tests)")
+    p.add_argument("--calib-iou", type=float, default=0.7, help="ellipse IoU for the sigma calibration match (default 0.7)")
+    return p
+
+
+def _f(x, spec=".1f") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def markdown(doc: dict) -> str:
+    preset = doc["preset"]
+    m, paper = doc["metrics"], PAPER_ROWS[preset]
+    from eval.metrics import _header
+
+    keys = list(paper) + [k for k in m if k not in paper]
+    lines = [f"# Ellipse R-CNN on {doc['set']} (preset {preset})", "",
+             f"Command: `{doc['command']}`", "",
+             f"Weights: `{doc['weights']}` (sha256 {doc['weights_sha256']}); {doc['n_images']} images, "
+             f"{doc['n_ground_truth']} GT objects, {doc['n_predictions']} predictions; "
+             f"{doc['ms_per_image']:.1f} ms/image on {doc['device']} (batch {doc['batch_size']}, inside predict).", "",
+             f"## Paper comparison ({PAPER_TABLE[preset]})", "",
+             "| Method | " + " | ".join(_header(k) for k in paper) + " |",
+             "|---|" + "|".join("---:" for _ in paper) + "|",
+             "| ours | " + " | ".join(_f(m.get(k)) for k in paper) + " |",
+             "| paper | " + " | ".join(_f(paper[k]) for k in paper) + " |", "",
+             "AP higher is better, MR lower is better; percent. ★: mean over the preset's thresholds.", "",
+             "## All metrics", "", "| metric | ours | paper |", "|---|---:|---:|"]
+    lines += [f"| {_header(k)} (`{k}`) | {_f(m.get(k))} | {_f(paper.get(k))} |" for k in keys]
+    c = doc["sigma_calibration"]
+    ref = c["reference"]
+    lines += ["", "## Sigma calibration", "",
+              f"Predictions matched to GT greedily by score at ellipse IoU >= {c['iou']:g}: {c['n_matched']} pairs "
+              f"({c['n_with_sigma']} with sigma). z = |error| / sigma per parameter (theta error modulo pi). "
+              "The uncertainty head models each offset as a Laplace variable and reports its standard deviation "
+              "(sqrt(2) x the Laplace scale) as the 1-sigma, so a calibrated head gives the Laplace column; "
+              "the Gaussian column is for reference. Only matched pairs count, so the largest errors (IoU < the "
+              "match IoU) are left out: the shares lean high.", "",
+              "| parameter | n | within 1 sigma | within 2 sigma | median z | median abs error | median sigma |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, s in c["per_parameter"].items():
+        unit = "rad" if name == "theta" else "px"
+        lines.append(f"| {name} | {s['n']} | {_f(None if s['within_1sigma'] is None else 100 * s['within_1sigma'])} % | "
+                     f"{_f(None if s['within_2sigma'] is None else 100 * s['within_2sigma'])} % | {_f(s['median_z'], '.3f')} | "
+                     f"{_f(s['median_abs_error'], '.3g')} {unit} | {_f(s['median_sigma'], '.3g')} {unit} |")
+    for dist in ("laplace", "gaussian"):
+        r = ref[dist]
+        lines.append(f"| *calibrated {dist}* | | {100 * r['within_1sigma']:.1f} % | {100 * r['within_2sigma']:.1f} % | "
+                     f"{r['median_z']:.3f} | | |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from detector.dataset import read_ellipse_coco
+    from detector.inference import EllipseDetector
+    from eval.detector_eval import predict_set, sigma_calibration
+    from eval.metrics import PRESETS, _read_json, compute_metrics, parse_ground_truth
+
+    try:
+        data = subset_set(_read_json(args.set), args.max_images)
+        gt = parse_ground_truth(data, args.set)
+        keep = set(gt.image_ids)
+        records = [r for r in read_ellipse_coco(args.set) if r.image_id in keep]
+        det = EllipseDetector.load(args.weights, args.device)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    results, predict_s = predict_set(det, records, args.batch_size)
+    wall = time.perf_counter() - t0
+    s = PRESETS[args.preset]
+    metrics = compute_metrics(gt, results, s["iou_range"], s["angle_range_deg"], s["default_iou"],
+                              mr_angle_range_deg=s["mr_angle_range_deg"])
+    calib = sigma_calibration(gt, results, args.calib_iou)
+    doc = {"command": command_line(), "weights": str(args.weights), "weights_sha256": sha256_prefix(args.weights),
+           "weights_metadata": det.metadata, "set": str(args.set), "preset": args.preset, "preset_ranges": s,
+           "n_images": len(records), "n_ground_truth": int(sum(len(v) for v in gt.ellipses.values())),
+           "n_predictions": len(results), "device": str(det.device), "torch_threads": torch.get_num_threads(),
+           "batch_size": args.batch_size, "ms_per_image": 1000.0 * predict_s / max(len(records), 1),
+           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "paper": PAPER_ROWS[args.preset],
+           "sigma_calibration": calib}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out.with_suffix(".json"), doc)
+    atomic_write_text(out.with_suffix(".md"), markdown(doc))
+    print(json.dumps({k: metrics.get(k) for k in PAPER_ROWS[args.preset]}, indent=1))
+    print(f"{len(records)} images, {doc['ms_per_image']:.1f} ms/image; wrote {out.with_suffix('.json')}, "
+          f"{out.with_suffix('.md')}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -53,7 +53,7 @@ from torchvision.ops import MultiScaleRoIAlign
 from quadric_slam.errors import GeometryError
 
 from .config import ModelConfig
-from .model import IMAGE_MEAN, IMAGE_STD, build_backbone, build_model, build_rpn
+from .model import IMAGE_MEAN, IMAGE_STD, _check_targets, build_backbone, build_model, build_rpn
 from .mvee import DEFAULT_TOLERANCE, masks_to_ellipses
 
 ELLIPSE_RCNN = "ellipse_rcnn"
@@ -145,23 +145,6 @@ def visible_part_targets(target: dict[str, Tensor], width: int, height: int) -> 
     else:
         masks = rasterize_ellipses(target["ellipses"], width, height) & boxes_pixel_mask(boxes, width, height)
     return {"boxes": boxes, "labels": target["labels"], "masks": masks.to(torch.uint8)}
-
-
-def _check_targets(targets: list[dict[str, Tensor]], n_images: int) -> None:
-    if len(targets) != n_images:
-        raise ValueError(f"got {len(targets)} targets for {n_images} images")
-    for i, t in enumerate(targets):
-        for key, width in (("boxes", 4), ("ellipses", 5)):
-            if key not in t:
-                raise ValueError(f"target {i}: missing {key!r}")
-            if t[key].ndim != 2 or t[key].shape[1] != width:
-                raise ValueError(f"target {i}: {key!r} must be (N, {width}), got {tuple(t[key].shape)}")
-        if "labels" not in t:
-            raise ValueError(f"target {i}: missing 'labels'")
-        if not t["boxes"].shape[0] == t["ellipses"].shape[0] == t["labels"].shape[0]:
-            raise ValueError(f"target {i}: boxes, ellipses and labels differ in length")
-        if t["ellipses"].numel() and bool((t["ellipses"][:, 2:4] <= 0).any()):
-            raise ValueError(f"target {i}: ellipse axes must be positive")
 
 
 # ----------------------------------------------------------------------------- mask pasting

@@ -19,8 +19,6 @@ Annotation conventions (DESIGN.md, "2D training and test sets"), for every objec
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -29,31 +27,14 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from quadric_slam.ellipse import ellipse_to_conic
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+from quadric_slam.scene_io import atomic_write_bytes
 
 CATEGORY = {"id": 1, "name": "object", "supercategory": "object"}
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_json_atomic(path: str | Path, obj: Any, indent: int | None = None) -> None:
     """Write ``obj`` as JSON to ``path`` via a temporary file and a rename."""
-    _atomic_write_bytes(Path(path), json.dumps(obj, indent=indent).encode("utf-8"))
+    atomic_write_bytes(Path(path), json.dumps(obj, indent=indent).encode("utf-8"))
 
 
 def write_png_atomic(path: str | Path, rgb: np.ndarray, compression: int | None = None) -> None:
@@ -65,7 +46,7 @@ def write_png_atomic(path: str | Path, rgb: np.ndarray, compression: int | None 
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), params)
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    _atomic_write_bytes(Path(path), buf.tobytes())
+    atomic_write_bytes(Path(path), buf.tobytes())
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:

@@ -125,23 +125,28 @@ def check_out_dir(out: Path, rrd: Path) -> None:
         raise InputError(str(rrd), None, None, "--rrd names a folder")
 
 
+def prediction_to_detections(pred: dict) -> list[Detection]:
+    """One image's ``EllipseDetector.predict`` output as :class:`Detection` records (score order kept)."""
+    sig = pred.get("sigmas")
+    return [Detection(ellipse=np.asarray(pred["ellipses"][k], float), score=float(pred["scores"][k]),
+                      visible_box=np.asarray(pred["visible_boxes"][k], float),
+                      sigma=None if sig is None else np.asarray(sig[k], float))
+            for k in range(len(pred["ellipses"]))]
+
+
+def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False) -> dict[str, list[Detection]]:
+    """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image."""
+    from tqdm import tqdm
+
+    return {name: prediction_to_detections(detector.predict([images[name]])[0])
+            for name in tqdm(list(images), desc="detecting", unit="image", file=sys.stderr, disable=not progress)}
+
+
 def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
-    det = EllipseDetector.load(weights)
-    names = list(images)
-    out: dict[str, list[Detection]] = {}
-    from tqdm import tqdm
-
-    for name in tqdm(names, desc="detecting", unit="image", file=sys.stderr, disable=not progress):
-        pred = det.predict([images[name]])[0]
-        sig = pred.get("sigmas")
-        out[name] = [Detection(ellipse=np.asarray(pred["ellipses"][k], float), score=float(pred["scores"][k]),
-                               visible_box=np.asarray(pred["visible_boxes"][k], float),
-                               sigma=None if sig is None else np.asarray(sig[k], float))
-                     for k in range(len(pred["ellipses"]))]
-    return out
+    return detect_images(EllipseDetector.load(weights), images, progress)
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
-from fusion.localize import read_images  # noqa: E402
+from fusion.localize import detect_images, read_images  # noqa: E402
 from fusion.pipeline import localize_detections  # noqa: E402
 from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds  # noqa: E402
 from quadric_slam.ellipsoid import project_ellipsoids  # noqa: E402
@@ -110,14 +110,7 @@ class DetectionCache:
                 self._detectors[tag] = EllipseDetector.load(weights)
             det = self._detectors[tag]
             images = images_of()
-            out = {}
-            for name in cameras:  # as fusion.localize.run_detector: one image per predict call
-                pred = det.predict([images[name]])[0]
-                sig = pred.get("sigmas")
-                out[name] = [Detection(ellipse=np.asarray(pred["ellipses"][k], float), score=float(pred["scores"][k]),
-                                       visible_box=np.asarray(pred["visible_boxes"][k], float),
-                                       sigma=None if sig is None else np.asarray(sig[k], float))
-                             for k in range(len(pred["ellipses"]))]
+            out = detect_images(det, {name: images[name] for name in cameras})
             path.parent.mkdir(parents=True, exist_ok=True)
             save_detections(path, out)
         dets = load_detections(path)

@@ -8,6 +8,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 
 
+def _reject_unknown_fields(cls, d: dict, what: str) -> None:
+    """``ValueError`` naming the keys of ``d`` that are not fields of the dataclass ``cls``."""
+    unknown = set(d) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {what} config fields: {sorted(unknown)}")
+
+
 @dataclass
 class ModelConfig:
     """Architecture of Ellipse R-CNN and the switches that make the paper's ablations.
@@ -67,10 +74,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown model config fields: {sorted(unknown)}")
+        _reject_unknown_fields(cls, d, "model")
         kw = dict(d)
         if "anchor_sizes" in kw:
             kw["anchor_sizes"] = tuple(tuple(x) for x in kw["anchor_sizes"])
@@ -121,10 +125,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown training config fields: {sorted(unknown)}")
+        _reject_unknown_fields(cls, d, "training")
         kw = dict(d)
         kw["model"] = ModelConfig.from_dict(kw.get("model", {}))
         if "lr_steps" in kw:

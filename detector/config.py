@@ -15,6 +15,9 @@ def _reject_unknown_fields(cls, d: dict, what: str) -> None:
         raise ValueError(f"unknown {what} config fields: {sorted(unknown)}")
 
 
+FEATURE_REGIONS = ("extended_square", "resized_box")
+
+
 @dataclass
 class ModelConfig:
     """Architecture of Ellipse R-CNN and the switches that make the paper's ablations.
@@ -44,8 +47,8 @@ class ModelConfig:
     anchor_aspect_ratios: tuple = (0.5, 1.0, 2.0)
     rpn_pre_nms_top_n_train: int = 600
     rpn_post_nms_top_n_train: int = 300
-    rpn_pre_nms_top_n_test: int = 300
-    rpn_post_nms_top_n_test: int = 150
+    rpn_pre_nms_top_n_test: int = 150
+    rpn_post_nms_top_n_test: int = 60
     rpn_batch_size_per_image: int = 128
     # box head (feature-region refinement, Sec. IV-C)
     box_roi_size: int = 7
@@ -60,6 +63,10 @@ class ModelConfig:
     concat_ellipse_features: bool = True  # classify on [f_c, f_e] (False: Ellipse R-CNN*)
     deepparts_patterns: int = 0  # > 0: DeepParts+ variant with this many learned occlusion patterns
     predict_sigma: bool = True  # uncertainty head (Laplace NLL on the offsets), beyond the paper
+    # regression strategies of Fig. 7 ((a)-(e); the defaults are the paper's (e)):
+    feature_region: str = "extended_square"  # or "resized_box": RoIAlign over the box itself, resized to a square (a)
+    angle_rectification: bool = True  # rho of Eq. 10 in the loss; False: the plain difference (a, b)
+    visibility_scale: bool = True  # the six offsets of Eq. 7; False: the five of Eq. 6 (delta_s fixed at 0, s = 1) (a-d)
     ellipse_loss_weight: float = 1.0
     occlusion_loss_weight: float = 1.0
     # inference
@@ -67,6 +74,10 @@ class ModelConfig:
     nms_thresh: float = 0.5
     detections_per_img: int = 50
     num_classes: int = 2  # background + object
+
+    def __post_init__(self) -> None:
+        if self.feature_region not in FEATURE_REGIONS:
+            raise ValueError(f"feature_region must be one of {FEATURE_REGIONS}, got {self.feature_region!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

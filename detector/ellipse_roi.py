@@ -77,11 +77,16 @@ class SquareRoIAlign(nn.Module):
     its samples per bin): 14x14 at 1 sample and 7x7 at 2x2 samples (torchvision's usual), for a
     quarter of the cost (RoIAlign's CPU backward is single-threaded and dominated training).
     Each size is then zero-padded on its own grid.
+
+    ``square=False`` is Fig. 7's strategy (a): RoIAlign over the box itself, so a rectangular
+    region is resized to the square grid (no padding: the whole grid is the box). The squares
+    returned (the reference of the offsets) are the extended squares either way.
     """
 
     def __init__(self, featmap_names: list[str], output_sizes: tuple[int, ...], zero_padding: bool,
-                 sampling_ratio: int = 1):
+                 sampling_ratio: int = 1, square: bool = True):
         super().__init__()
+        self.square = square
         self.output_sizes = tuple(int(s) for s in output_sizes)
         big = max(self.output_sizes)
         if any(big % s for s in self.output_sizes):
@@ -94,12 +99,12 @@ class SquareRoIAlign(nn.Module):
         """Features ``(N, C, n, n)`` per output size for the visible boxes (concatenated over
         images), and the squares as boxes ``(N, 4)``."""
         squares = [extended_square_boxes(b) for b in boxes]
-        full = self.pool(features, squares, image_shapes)
+        full = self.pool(features, squares if self.square else boxes, image_shapes)
         big = full.shape[-1]
         out = [full if n == big else F.avg_pool2d(full, big // n) for n in self.output_sizes]
         all_boxes = torch.cat(boxes)
         all_squares = torch.cat(squares)
-        if self.zero_padding:
+        if self.zero_padding and self.square:
             out = [f * visible_cell_mask(all_boxes, all_squares, n)[:, None].to(f.dtype)
                    for f, n in zip(out, self.output_sizes)]
         return out, all_squares

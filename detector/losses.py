@@ -16,14 +16,17 @@ from .ellipse_coder import angle_residual
 SMOOTH_L1_BETA = 1.0 / 9.0
 
 
-def ellipse_offset_residuals(pred: Tensor, target: Tensor) -> Tensor:
-    """``delta - delta*`` per offset ``(P, K)``; the last (``delta_Theta``) is ``rho / pi`` (Eq. 10)."""
+def ellipse_offset_residuals(pred: Tensor, target: Tensor, rectify: bool = True) -> Tensor:
+    """``delta - delta*`` per offset ``(P, K)``; the last (``delta_Theta``) is ``rho / pi`` (Eq. 10),
+    or the plain difference when ``rectify`` is False (Fig. 7's strategies without rectification)."""
+    if not rectify:
+        return pred - target
     return torch.cat([pred[:, :-1] - target[:, :-1], angle_residual(pred[:, -1:], target[:, -1:])], dim=1)
 
 
-def ellipse_regression_loss(pred: Tensor, target: Tensor, num_sampled: int) -> Tensor:
+def ellipse_regression_loss(pred: Tensor, target: Tensor, num_sampled: int, rectify: bool = True) -> Tensor:
     """L_e (Eq. 9): smooth L1 on the offset residuals of the positives, ``/ num_sampled``."""
-    r = ellipse_offset_residuals(pred, target)
+    r = ellipse_offset_residuals(pred, target, rectify)
     return F.smooth_l1_loss(r, torch.zeros_like(r), beta=SMOOTH_L1_BETA, reduction="sum") / max(num_sampled, 1)
 
 

@@ -80,7 +80,8 @@ class EllipseRoIHeads(RoIHeads):
                          bbox_reg_weights=None, score_thresh=config.score_thresh, nms_thresh=config.nms_thresh,
                          detections_per_img=config.detections_per_img)
         self.config = config
-        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding)
+        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding,
+                                          square=config.feature_region == "extended_square")
         self.ellipse_head = EllipseHead(config, channels)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
@@ -104,6 +105,10 @@ class EllipseRoIHeads(RoIHeads):
         regions = refined if self.config.refine_region else [p.detach() for p in proposals]
         (f14, f7), squares_xyxy = self.square_pool(features, regions, image_shapes)
         out = self.ellipse_head(f14, f7)
+        if not self.config.visibility_scale:
+            # the five offsets of Eq. 6: delta_s held at 0, i.e. s' = 2 exp(0) - 1 = 1 (Eq. 8)
+            out["offsets"] = torch.cat([out["offsets"][:, :4], torch.zeros_like(out["offsets"][:, 4:5]),
+                                        out["offsets"][:, 5:]], dim=1)
         all_regions = torch.cat(regions)
         squares = boxes_to_squares(all_regions)
 
@@ -118,17 +123,23 @@ class EllipseRoIHeads(RoIHeads):
                     e = e.new_tensor([[0.0, 0.0, 1.0, 1.0, 0.0]])
                 gt_ell.append(e[idx])
             gt_pos = torch.cat(gt_ell)[pos]
-            target_offsets = encode_ellipses(gt_pos, squares[pos], use_scale=True)
+            target_offsets = encode_ellipses(gt_pos, squares[pos], use_scale=self.config.visibility_scale)
+            if not self.config.visibility_scale:
+                target_offsets = torch.cat([target_offsets[:, :4], torch.zeros_like(target_offsets[:, :1]),
+                                            target_offsets[:, 4:]], dim=1)
             pred_offsets = out["offsets"][pos]
             n = labels_all.numel()
+            rectify = self.config.angle_rectification
             losses = {"loss_classifier": loss_cls, "loss_box_reg": loss_box,
-                      "loss_ellipse": self.config.ellipse_loss_weight * ellipse_regression_loss(pred_offsets, target_offsets, n)}
+                      "loss_ellipse": self.config.ellipse_loss_weight * ellipse_regression_loss(
+                          pred_offsets, target_offsets, n, rectify)}
             if "mask_logits" in out:
                 size = self.config.ellipse_roi_sizes[0]
-                mask_t = visible_ellipse_targets(gt_pos, all_regions[pos], squares_xyxy[pos], size)
+                grid = squares_xyxy if self.config.feature_region == "extended_square" else all_regions
+                mask_t = visible_ellipse_targets(gt_pos, all_regions[pos], grid[pos], size)
                 losses["loss_occlusion"] = self.config.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
             if "laplace_scales" in out:
-                resid = ellipse_offset_residuals(pred_offsets, target_offsets)
+                resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
                 losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n)
             return [], losses
         return self.postprocess(out, refined, regions, squares), {}

@@ -281,7 +281,10 @@ RESUME_FREE_FIELDS = frozenset({"epochs", "max_iters", "log_every", "checkpoint_
 
 
 def _resume_relevant(cfg_dict: dict) -> dict:
-    return {k: v for k, v in cfg_dict.items() if k not in RESUME_FREE_FIELDS}
+    """The fields a resume must keep, with defaults filled in (a checkpoint written before a field
+    was added carries that field's default)."""
+    full = TrainConfig.from_dict(cfg_dict).to_dict()
+    return {k: v for k, v in full.items() if k not in RESUME_FREE_FIELDS}
 
 
 def _append_log(path: Path, obj: dict) -> None:
@@ -300,7 +303,8 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
 
     ``max_iters`` overrides the iteration budget (the schedule is laid out over it);
     ``stop_after`` stops at that iteration with a checkpoint, the schedule unchanged
-    (resume later with ``resume=True``). On CPU ``torch.set_num_threads(os.cpu_count())``.
+    (resume later with ``resume=True``). On CPU ``torch.set_num_threads`` gets ``OMP_NUM_THREADS`` when set, else
+    every core (shared among a node's processes under torchrun).
     """
     from .baselines import build_detector
     from .weights_io import save_weights
@@ -313,8 +317,11 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
     if dev.type == "cuda" and dist_info.world_size > 1:
         dev = torch.device("cuda", dist_info.local_rank)
         torch.cuda.set_device(dev)
-    if dev.type == "cpu":  # all cores, shared among the processes of this node under torchrun
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
+    if dev.type == "cpu":  # OMP_NUM_THREADS when set, else all cores shared among this node's processes
+        omp = os.environ.get("OMP_NUM_THREADS", "")
+        threads = int(omp) if omp.isdigit() and int(omp) > 0 else \
+            (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+        torch.set_num_threads(max(1, threads))
     ckpt_path = out_dir / CHECKPOINT_NAME
     ckpt = load_checkpoint(ckpt_path) if resume else None
     if ckpt is not None:

@@ -13,6 +13,8 @@ COMMANDS = {
     "generate-soe": ("eval.soe", "generate the SOE set (synthetic occluded ellipses)"),
     "generate-fruit": ("eval.fruit_scenes", "generate fruit scenes (SOF analogue, 3D test sets)"),
     "contact-sheet": ("eval.contact_sheet", "draw a grid of samples with their ground-truth ellipses"),
+    "regression-study": ("eval.regression_study", "the regression-strategy study of Fig. 7 ((a)-(e), unoccluded and occluded)"),
+    "tables": ("eval.tables", "train, evaluate and tabulate every row of the paper's 2D tables (make tables)"),
     "fddb-cv": ("eval.fddb", "FDDB 10-fold cross-validation (train on nine folds, test on the tenth; Table FDDB)"),
 }
 

@@ -42,11 +42,28 @@ def draw_annotations(rgb: np.ndarray, annotations: list[dict], scale: int = 3) -
         p1 = (int(round(((x + w + 0.5) * scale - 1) * f)), int(round(((y + h + 0.5) * scale - 1) * f)))
         cv2.rectangle(big, p0, p1, BOX_COLOR, 1, cv2.LINE_AA, SHIFT)
         if "ellipse" in ann:
-            cx, cy, a, b, theta = ann["ellipse"]
-            center = (int(round(_to_canvas(cx, scale) * f)), int(round(_to_canvas(cy, scale) * f)))
-            axes = (int(round(a * scale * f)), int(round(b * scale * f)))
-            cv2.ellipse(big, center, axes, float(np.degrees(theta)), 0, 360, ELLIPSE_COLOR, 1, cv2.LINE_AA, SHIFT)
+            draw_ellipse(big, ann["ellipse"], scale, ELLIPSE_COLOR)
     return big
+
+
+def draw_ellipse(canvas: np.ndarray, ellipse, scale: int, color, thickness: int = 1) -> None:
+    """Draw ``(cx, cy, a, b, theta)`` (source pixels, rad) on a canvas upscaled ``scale`` times, in place."""
+    f = 1 << SHIFT
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    center = (int(round(_to_canvas(cx, scale) * f)), int(round(_to_canvas(cy, scale) * f)))
+    axes = (int(round(a * scale * f)), int(round(b * scale * f)))
+    cv2.ellipse(canvas, center, axes, float(np.degrees(theta)), 0, 360, color, thickness, cv2.LINE_AA, SHIFT)
+
+
+def tile_grid(tiles: list[np.ndarray], cols: int, pad: int = 4) -> np.ndarray:
+    """Equal-size RGB tiles in a white grid of ``cols`` columns, row by row."""
+    th, tw = tiles[0].shape[:2]
+    rows = (len(tiles) + cols - 1) // cols
+    sheet = np.full((rows * (th + pad) + pad, cols * (tw + pad) + pad, 3), 255, np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, cols)
+        sheet[pad + r * (th + pad): pad + r * (th + pad) + th, pad + c * (tw + pad): pad + c * (tw + pad) + tw] = tile
+    return sheet
 
 
 def contact_sheet(set_path: str | Path, n: int = 16, cols: int = 4, scale: int = 3, seed: int = 0) -> np.ndarray:
@@ -75,14 +92,7 @@ def contact_sheet(set_path: str | Path, n: int = 16, cols: int = 4, scale: int =
         if bgr is None:
             raise InputError(str(set_path), f"images[{int(k)}]", "file_name", f"cannot read image {path}")
         tiles.append(draw_annotations(bgr[..., ::-1].copy(), by_image.get(entry["id"], []), scale))
-    th, tw = tiles[0].shape[:2]
-    rows = (len(tiles) + cols - 1) // cols
-    pad = 4
-    sheet = np.full((rows * (th + pad) + pad, cols * (tw + pad) + pad, 3), 255, np.uint8)
-    for i, tile in enumerate(tiles):
-        r, c = divmod(i, cols)
-        sheet[pad + r * (th + pad): pad + r * (th + pad) + th, pad + c * (tw + pad): pad + c * (tw + pad) + tw] = tile
-    return sheet
+    return tile_grid(tiles, cols)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -166,6 +166,31 @@ def sample_soe_layout(rng: np.random.Generator, size: int = IMAGE_SIZE) -> SoeLa
     return SoeLayout(ellipses, np.array(triangles).reshape(-1, 3, 2), ecol, tcol, size)
 
 
+def sample_separated_layout(rng: np.random.Generator, size: int = IMAGE_SIZE) -> SoeLayout:
+    """Fig. 7's *unoccluded* case: 1-4 ellipses of the same distribution (centres anywhere in the
+    image), each resampled until it overlaps no other (pixel masks disjoint) and lies wholly in
+    the image; no triangles, so every r_o is 1."""
+    while True:
+        ellipses, masks = [], []
+        for _ in range(int(rng.integers(1, 5))):
+            for _try in range(30):
+                e = _sample_ellipse(rng, rng.uniform(34, size - 35, 2), size)
+                m = rasterized_ellipse_masks(e[None], size, size)[0]
+                if not any((m & other).any() for other in masks):
+                    ellipses.append(e)
+                    masks.append(m)
+                    break
+        if ellipses:
+            break
+    ellipses = np.stack(ellipses)
+    h0, s0, v0 = rng.uniform(0, 1), rng.uniform(0.35, 0.9), rng.uniform(0.45, 0.95)
+    ecol = np.stack([hsv_color(h0 + rng.normal(0, 0.03), s0 + rng.normal(0, 0.08), v0 + rng.normal(0, 0.08)) for _ in ellipses])
+    return SoeLayout(ellipses, np.zeros((0, 3, 2)), ecol, np.zeros((0, 3)), size)
+
+
+LAYOUTS = {"occluded": sample_soe_layout, "separated": sample_separated_layout}
+
+
 def render_soe(layout: SoeLayout, rng: np.random.Generator, occluders: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``(rgb uint8 (H, W, 3), id buffer (H, W))`` of a layout; ``occluders=False`` leaves the triangles out."""
     n = layout.size
@@ -188,20 +213,24 @@ def render_soe(layout: SoeLayout, rng: np.random.Generator, occluders: bool = Tr
 
 def _render_image(task: tuple) -> dict:
     """Worker: render image ``index`` of a split, write its PNG, return its COCO annotations."""
-    out_dir, split, seed, index = task
+    out_dir, split, seed, index, layout_name = task
     rng = np.random.default_rng([int(seed), SPLIT_STREAM[split], int(index)])
-    layout = sample_soe_layout(rng)
+    layout = LAYOUTS[layout_name](rng)
     rgb, ids = render_soe(layout, rng)
     name = f"images/{index:06d}.png"
     write_png_atomic(Path(out_dir) / name, rgb)
     return {"file_name": name, "annotations": object_annotations(ids, layout.ellipses)}
 
 
-def generate_soe_split(out_dir: str | Path, split: str, n_images: int, seed: int, workers: int = 1) -> dict:
-    """Render ``n_images`` SOE images into ``out_dir`` (``images/`` + ``annotations.json``)."""
+def generate_soe_split(out_dir: str | Path, split: str, n_images: int, seed: int, workers: int = 1,
+                       layout: str = "occluded") -> dict:
+    """Render ``n_images`` SOE images into ``out_dir`` (``images/`` + ``annotations.json``);
+    ``layout``: "occluded" (the SOE set) or "separated" (Fig. 7's unoccluded ellipses)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {tuple(LAYOUTS)}, got {layout!r}")
     out_dir = Path(out_dir)
-    tasks = [(str(out_dir), split, seed, i) for i in range(n_images)]
-    coco = CocoBuilder(f"SOE ({split}), seed {seed}")
+    tasks = [(str(out_dir), split, seed, i, layout) for i in range(n_images)]
+    coco = CocoBuilder(f"SOE ({split}), seed {seed}" if layout == "occluded" else f"SOE {layout} ({split}), seed {seed}")
     if workers <= 1:
         results = map(_render_image, tasks)
         pool = None
@@ -226,12 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test", type=int, default=1500, help="test images")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--layout", choices=tuple(LAYOUTS), default="occluded",
+                   help="occluded: the SOE set; separated: Fig. 7's unoccluded ellipses")
     args = p.parse_args(argv)
     if args.train < 0 or args.test < 0 or args.seed < 0 or args.workers < 1:
         p.error("--train/--test/--seed must be >= 0 and --workers >= 1")
     for split, n in (("train", args.train), ("test", args.test)):
         if n:
-            generate_soe_split(Path(args.out) / split, split, n, args.seed, args.workers)
+            generate_soe_split(Path(args.out) / split, split, n, args.seed, args.workers, args.layout)
     return 0
 
 

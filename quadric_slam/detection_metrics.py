@@ -264,6 +264,26 @@ def log_average_miss_rate(scores: np.ndarray, is_tp: np.ndarray, n_gt: int, n_im
     return float(np.exp(np.mean(np.log(np.maximum(miss[idx], 1e-10)))))
 
 
+def precision_recall_curve(scores: np.ndarray, is_tp: np.ndarray, n_gt: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(recall, precision)`` after each detection by decreasing score (fractions), with
+    precision replaced by its monotone envelope (what COCO's AP integrates)."""
+    order = np.argsort(-np.asarray(scores, float), kind="mergesort")
+    tp = np.asarray(is_tp, bool)[order]
+    tp_sum = np.cumsum(tp, dtype=float)
+    precision = tp_sum / np.maximum(np.arange(1, len(tp) + 1, dtype=float), 1.0)
+    envelope = np.maximum.accumulate(precision[::-1])[::-1] if len(tp) else precision
+    return tp_sum / max(n_gt, 1), envelope
+
+
+def miss_rate_fppi_curve(scores: np.ndarray, is_tp: np.ndarray, n_gt: int,
+                         n_images: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(fppi, miss_rate)`` after each detection by decreasing score (Dollar et al.'s curve, the
+    one the log-average miss rate samples)."""
+    order = np.argsort(-np.asarray(scores, float), kind="mergesort")
+    tp = np.asarray(is_tp, bool)[order]
+    return np.cumsum(~tp) / max(n_images, 1), 1.0 - np.cumsum(tp) / max(n_gt, 1)
+
+
 # --------------------------------------------------------------------------- evaluation
 
 
@@ -310,6 +330,16 @@ class MatchResult:
     def mr(self) -> np.ndarray:
         """Log-average miss rate per criterion (fraction), the mean over categories."""
         return self._per_category(lambda s, m, n: log_average_miss_rate(s, m, n, self.n_images))
+
+    def curves(self, criterion: int = 0) -> dict[str, np.ndarray]:
+        """Precision-recall and miss-rate-vs-FPPI curves of one criterion, all categories pooled:
+        ``recall``, ``precision``, ``fppi``, ``miss_rate`` (fractions, one point per detection)."""
+        keep = ~self.ignored[criterion]
+        s, m = self.scores[keep], self.matched[criterion, keep]
+        n = sum(self.n_gt.values())
+        recall, precision = precision_recall_curve(s, m, n)
+        fppi, miss = miss_rate_fppi_curve(s, m, n, self.n_images)
+        return {"recall": recall, "precision": precision, "fppi": fppi, "miss_rate": miss}
 
 
 class DetectionEvaluator:

@@ -24,6 +24,11 @@ ABLATIONS = {
     "senet": dict(occlusion_head=False, attention=True),
     "star": dict(concat_ellipse_features=False),
     "no_sigma": dict(predict_sigma=False),
+    # the regression strategies of Fig. 7
+    "fig7_a": dict(feature_region="resized_box", visibility_scale=False, angle_rectification=False,
+                   refine_region=False, occlusion_head=False, attention=False),
+    "fig7_c": dict(visibility_scale=False, refine_region=False, occlusion_head=False, attention=False),
+    "resized_box_with_occlusion_head": dict(feature_region="resized_box"),
 }
 
 

@@ -94,3 +94,17 @@ def test_contact_sheet_draws_the_ground_truth(tmp_path):
     cyan = np.all(np.abs(sheet.astype(int) - contact_sheet.BOX_COLOR) < 40, axis=-1)
     assert yellow.sum() > 200 and cyan.sum() > 200
     assert contact_sheet.main(["--set", str(tmp_path / "missing.json"), "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_separated_layout_has_disjoint_whole_ellipses_and_no_occluders(seed):
+    from eval.coco_io import rasterized_ellipse_masks
+    from eval.soe import sample_separated_layout
+
+    layout = sample_separated_layout(np.random.default_rng(seed))
+    assert 1 <= len(layout.ellipses) <= 4 and len(layout.triangles) == 0
+    masks = rasterized_ellipse_masks(layout.ellipses, layout.size, layout.size)
+    assert masks.sum(axis=0).max() == 1
+    rgb, ids = soe.render_soe(layout, np.random.default_rng(seed))
+    for i, m in enumerate(masks):
+        assert np.array_equal(ids == i, m)  # every ellipse wholly visible (r_o = 1)

@@ -324,14 +324,9 @@ def load_poses(path: str | os.PathLike, views_dir: str | os.PathLike | None = No
     return _load_native(data, file, vdir)
 
 
-def _load_native(data: dict, file: str, vdir: Path | None) -> dict[str, Camera]:
-    views = _require(data, "views", file, None)
-    if not isinstance(views, list) or not views:
-        raise InputError(file, None, "views", "must be a non-empty array of views")
-    top_k = _intrinsic_matrix(data["K"], file, None) if "K" in data else None
-    top_w = _positive_int(data["width"], file, None, "width") if "width" in data else None
-    top_h = _positive_int(data["height"], file, None, "height") if "height" in data else None
-    cameras: dict[str, Camera] = {}
+def _named_views(views: list, file: str):
+    """``(entry, view, image name)`` for each ``views[i]``: a JSON object with an ``image`` name
+    that no earlier view has (InputError naming ``file`` and the entry otherwise)."""
     seen: dict[str, int] = {}
     for i, view in enumerate(views):
         entry = f"views[{i}]"
@@ -340,6 +335,18 @@ def _load_native(data: dict, file: str, vdir: Path | None) -> dict[str, Camera]:
         name = normalize_image_name(_require(view, "image", file, entry), file, entry)
         _check_unique(name, seen, file, entry, "image", "views")
         seen[name] = i
+        yield entry, view, name
+
+
+def _load_native(data: dict, file: str, vdir: Path | None) -> dict[str, Camera]:
+    views = _require(data, "views", file, None)
+    if not isinstance(views, list) or not views:
+        raise InputError(file, None, "views", "must be a non-empty array of views")
+    top_k = _intrinsic_matrix(data["K"], file, None) if "K" in data else None
+    top_w = _positive_int(data["width"], file, None, "width") if "width" in data else None
+    top_h = _positive_int(data["height"], file, None, "height") if "height" in data else None
+    cameras: dict[str, Camera] = {}
+    for entry, view, name in _named_views(views, file):
         if vdir is not None and not image_path(vdir, name).is_file():
             raise InputError(file, entry, "image", f"no file {name!r} in the views folder {str(vdir)!r}")
         k = _intrinsic_matrix(view["K"], file, entry) if "K" in view else top_k
@@ -521,14 +528,7 @@ def load_detections(path: str | os.PathLike) -> dict[str, list[Detection]]:
     if not isinstance(views, list):
         raise InputError(file, None, "views", "must be an array of views")
     out: dict[str, list[Detection]] = {}
-    seen: dict[str, int] = {}
-    for i, view in enumerate(views):
-        entry = f"views[{i}]"
-        if not isinstance(view, dict):
-            raise InputError(file, entry, None, "must be a JSON object")
-        name = normalize_image_name(_require(view, "image", file, entry), file, entry)
-        _check_unique(name, seen, file, entry, "image", "views")
-        seen[name] = i
+    for entry, view, name in _named_views(views, file):
         dets = _require(view, "detections", file, entry)
         if not isinstance(dets, list):
             raise InputError(file, entry, "detections", "must be an array")

@@ -1,4 +1,4 @@
-"""``python -m detector train|detect|evaluate``.
+"""``python -m detector train|detect|evaluate|export``.
 
 * ``train --data DIR --config CONFIG.json --out RUN_DIR [--resume] [--max-iters N] [--device cpu|cuda]``
   (see :mod:`detector.train`; multi-GPU: ``torchrun --nproc_per_node G -m detector train ...``)
@@ -6,6 +6,8 @@
   png/jpg image of a folder, in sorted name order.
 * ``evaluate --weights FILE --set SET/annotations.json --out PRED.json``: predictions on a COCO+ellipse
   set in the COCO results form with ``ellipse`` (and ``sigma``), for ``python -m eval metrics``.
+* ``export --weights FILE --out FILE [--fp16]``: a copy of a weights file (and its JSON), with
+  float16 tensors when ``--fp16`` (half the size; loading casts back to float32).
 
 Exit status: 0 done, 2 bad input (the message names the file and field, no traceback), 1 a fault.
 """
@@ -94,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="predict on a COCO+ellipse set -> COCO results with ellipse")
     e.add_argument("--set", required=True, help="annotations.json of the set")
     e.add_argument("--out", required=True, help="predictions JSON to write")
+    x = sub.add_parser("export", help="copy weights, optionally as float16")
+    x.add_argument("--weights", required=True, help="weights .safetensors to copy")
+    x.add_argument("--out", required=True, help="weights .safetensors to write (its .json beside it)")
+    x.add_argument("--fp16", action="store_true", help="store floating-point tensors as float16")
     for p in (d, e):
         p.add_argument("--weights", default=None, help="weights .safetensors (its .json beside it); default: shipped fruit weights")
         p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
@@ -109,6 +115,12 @@ def main(argv: list[str] | None = None) -> int:
             from .train import run_from_args
 
             return run_from_args(args)
+        if args.command == "export":
+            from .weights_io import export_weights
+
+            paths = export_weights(args.weights, args.out, args.fp16)
+            print(f"wrote {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB) and {paths[1]}")
+            return 0
         return _detect(args) if args.command == "detect" else _evaluate(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -124,6 +124,23 @@ def load_state_into(model: torch.nn.Module, weights: LoadedWeights) -> None:
     _unwrap(model).load_state_dict(weights.state_dict, strict=True)
 
 
+def export_weights(src: str | Path, dst: str | Path, fp16: bool = False) -> tuple[Path, Path]:
+    """Copy a weights file (and its config) to ``dst``, with its floating-point tensors in float16
+    when ``fp16`` (half the size; loading casts them back to the model's float32). Refuses a
+    tensor that float16 cannot hold (a value over 65504)."""
+    weights = load_weights(src)
+    state = dict(weights.state_dict)
+    if fp16:
+        for k, v in state.items():
+            if v.is_floating_point():
+                h = v.to(torch.float16)
+                if not bool(torch.isfinite(h).all()):
+                    raise InputError(str(src), None, "tensors", f"{k} has values beyond float16's range")
+                state[k] = h
+    meta = {**weights.metadata, "exported_from": Path(src).name, "dtype": "float16" if fp16 else "as trained"}
+    return save_weights(dst, state, weights.config, meta)
+
+
 def build_model_from_weights(path: str | Path, device: str | torch.device = "cpu"):
     """``(model in eval mode on device, ModelConfig, metadata)`` from a weights file.
 

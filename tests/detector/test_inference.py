@@ -156,3 +156,20 @@ def test_detect_writes_detections_json(weights, images, tmp_path):
         assert dets[name][0].sigma is not None and dets[name][0].visible_box is not None
     assert detector_main(["detect", "--images", str(tmp_path / "none"), "--weights", str(weights[0]),
                           "--out", str(out)]) == 2
+
+
+def test_fp16_export_halves_the_file_and_loads_as_float32(weights, tmp_path, capsys):
+    path, model = weights
+    out = tmp_path / "half.safetensors"
+    assert detector_main(["export", "--weights", str(path), "--out", str(out), "--fp16"]) == 0
+    assert out.stat().st_size < 0.55 * path.stat().st_size
+    half = load_weights(out)
+    assert half.config == FAST and half.metadata["dtype"] == "float16" and half.metadata["note"] == "test"
+    det = EllipseDetector.load(out, "cpu")
+    for k, v in det.model.state_dict().items():
+        ref = model.state_dict()[k]
+        assert v.dtype == ref.dtype  # cast back to the model's dtype
+        if v.is_floating_point():
+            assert torch.equal(v, ref.to(torch.float16).to(ref.dtype))
+    assert detector_main(["export", "--weights", str(tmp_path / "none.safetensors"), "--out", str(out)]) == 2
+    assert "no such weights file" in capsys.readouterr().err

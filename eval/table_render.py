@@ -159,6 +159,22 @@ def checks_md(checks: list[dict]) -> str:
     return "\n".join(lines) if lines else "(too few rows evaluated to check the ordering)"
 
 
+def table_3d_md(doc: dict) -> str:
+    """The 3D table (scripts/eval_3d.py's JSON) as rows of the three errors beside the paper's."""
+    lines = ["| Method | rotation (deg) | position (cm) | size (%) | long axis, elongated kinds (deg) | recall |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for r in doc["rows"]:
+        m, s = r["summary"]["mean"], r["summary"]
+        long_axis = s.get("elongated_mean", {}).get("long_axis_error_deg") if s.get("elongated_mean") else None
+        lines.append(f"| {r['label']} | {_fmt(m['rotation_error_deg'])} | {m['position_error_cm']:.2f} | "
+                     f"{_fmt(m['size_error_percent'])} | {_fmt(long_axis)} | "
+                     f"{_fmt(None if s['recall'] is None else 100 * s['recall'])} % |")
+    for name, v in doc.get("paper", {}).items():
+        lines.append(f"| *paper: {name}* | *{v['rotation_error_deg']}* | *{v['position_error_cm']}* | "
+                     f"*{v['size_error_percent']}* | | |")
+    return "\n".join(lines)
+
+
 def plot_curves(rows: dict[str, dict], out: Path, title: str) -> None:
     """PR and MR-FPPI curves of every evaluated row, side by side (PNG)."""
     import matplotlib
@@ -226,7 +242,12 @@ def render_tables(profile: str, dataset: str, results: Path, runs: Path | None =
           "paper's -bbox detectors are box outputs of the same families).", "",
           "## Standard COCO AP", "", standard_table_md(rows), "",
           "Pixel IoU: the ellipses rasterised on the image (pixel centres), as the paper's Table fddbStandard.", "",
-          "## Training budget per row", "", budget_md(rows), "",
+          "## Training budget per row", "", budget_md(rows), ""]
+    t3d = folder / "table_3d.json"
+    if t3d.is_file():
+        md += ["## 3D (Table 3D), the same-budget models", "", table_3d_md(json.loads(t3d.read_text())), "",
+               f"`{json.loads(t3d.read_text()).get('command', '')}`; 24 settings; details in `table_3d.md`.", ""]
+    md += [
           "![curves](curves.png)", ""]
     plot_curves(rows, folder / "curves.png", f"{spec['table']}, {profile} profile")
     if runs is not None and data is not None:

@@ -76,8 +76,14 @@ def test_render_writes_the_tables_and_checks_the_ordering(tmp_path):
     aps = {"mask_rcnn_plus": 20, "ellipse_rcnn_minus": 30, "ellipse_rcnn_minus_r": 25, "ellipse_rcnn": 40}
     for key, ap in aps.items():
         (folder / f"{key}.json").write_text(json.dumps(_fake_row(key, ap)))
+    mean = {"rotation_error_deg": 20.0, "position_error_cm": 1.5, "size_error_percent": 9.0}
+    t3d = {"command": "eval_3d", "rows": [{"label": "Mask R-CNN+, 3 views", "summary": {
+        "mean": mean, "recall": 0.9, "elongated_mean": {"long_axis_error_deg": 7.0}}}],
+        "paper": {"Mask R-CNN+": {"rotation_error_deg": 37.2, "position_error_cm": 3.3, "size_error_percent": 28.5}}}
+    (folder / "table_3d.json").write_text(json.dumps(t3d))
     doc = table_render.render_tables("cpu", "sof", tmp_path)
     md = (folder / "table.md").read_text()
+    assert "| Mask R-CNN+, 3 views | 20.0 | 1.50 | 9.0 | 7.0 | 90.0 % |" in md and "*37.2*" in md
     assert (folder / "curves.png").stat().st_size > 1000
     assert "*41.2*" in md and "not trained yet" in md  # the paper's row; DeepParts+ is missing
     checks = {(c["row"], c["base"]): c for c in doc["ordering_checks"]}

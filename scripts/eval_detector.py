@@ -32,14 +32,20 @@ from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
 from quadric_slam.errors import InputError  # noqa: E402
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
 
-#: The paper's Ellipse R-CNN rows (Table SOF "tab:ue", Table SOE "tab:ellipse"), percent, keyed as compute_metrics.
-PAPER_ROWS = {
-    "sof": {"AP_star": 41.2, "AP@0.70": 83.9, "AP@0.80": 39.0, "MR_star": 63.4, "MR@0.70": 19.0, "MR@0.80": 68.5,
-            "AP_theta_star": 56.4, "APtheta@45": 76.5, "APtheta@25": 66.8},
-    "soe": {"AP_star": 51.5, "AP@0.75": 89.9, "AP@0.85": 58.9, "MR_star": 53.8, "MR@0.75": 13.3, "MR@0.85": 50.9,
-            "AP_theta_star": 52.3, "APtheta@10": 76.8, "MR_theta_star": 24.7, "MRtheta@4": 18.5},
-}
-PAPER_TABLE = {"sof": "Table SOF (tab:ue), Ellipse R-CNN row", "soe": "Table SOE (tab:ellipse), Ellipse R-CNN row"}
+from eval.table_rows import DATASETS, ROW_KEYS, row_by_key  # noqa: E402
+
+PRESET_DATASET = {"sof": "sof", "soe": "soe"}
+
+
+def paper_row(preset: str, method: str) -> dict:
+    """The paper's row of ``method`` in the preset's table (Table SOF "tab:ue" / SOE "tab:ellipse"),
+    keyed as compute_metrics, percent."""
+    spec = DATASETS[PRESET_DATASET[preset]]
+    return dict(zip(spec["columns"], spec["paper"][method]))
+
+
+def paper_table(preset: str, method: str) -> str:
+    return f"{DATASETS[PRESET_DATASET[preset]]['table']}, {row_by_key(method).name} row"
 
 
 def subset_set(data: dict, max_images: int | None) -> dict:
@@ -55,7 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, help="Ellipse R-CNN weights (.safetensors with its .json)")
     p.add_argument("--set", required=True, help="COCO+ellipse annotations.json of the test set")
-    p.add_argument("--preset", choices=sorted(PAPER_ROWS), default="sof", help="the paper's ranges and row (default sof)")
+    p.add_argument("--preset", choices=sorted(PRESET_DATASET), default="sof", help="the paper's ranges and table (default sof)")
+    p.add_argument("--method", default="ellipse_rcnn", choices=[k for k in ROW_KEYS if k != "mask_rcnn_visible"],
+                   help="the paper's row to compare with (default ellipse_rcnn)")
     p.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
@@ -71,16 +79,16 @@ def _f(x, spec=".1f") -> str:
 
 def markdown(doc: dict) -> str:
     preset = doc["preset"]
-    m, paper = doc["metrics"], PAPER_ROWS[preset]
+    m, paper = doc["metrics"], doc["paper"]
     from eval.metrics import _header
 
     keys = list(paper) + [k for k in m if k not in paper]
-    lines = [f"# Ellipse R-CNN on {doc['set']} (preset {preset})", "",
+    lines = [f"# {row_by_key(doc.get('method', 'ellipse_rcnn')).name} on {doc['set']} (preset {preset})", "",
              f"Command: `{doc['command']}`", "",
              f"Weights: `{doc['weights']}` (sha256 {doc['weights_sha256']}); {doc['n_images']} images, "
              f"{doc['n_ground_truth']} GT objects, {doc['n_predictions']} predictions; "
              f"{doc['ms_per_image']:.1f} ms/image on {doc['device']} (batch {doc['batch_size']}, inside predict).", "",
-             f"## Paper comparison ({PAPER_TABLE[preset]})", "",
+             f"## Paper comparison ({paper_table(preset, doc.get('method', 'ellipse_rcnn'))})", "",
              "| Method | " + " | ".join(_header(k) for k in paper) + " |",
              "|---|" + "|".join("---:" for _ in paper) + "|",
              "| ours | " + " | ".join(_f(m.get(k)) for k in paper) + " |",
@@ -90,6 +98,8 @@ def markdown(doc: dict) -> str:
     lines += [f"| {_header(k)} (`{k}`) | {_f(m.get(k))} | {_f(paper.get(k))} |" for k in keys]
     c = doc["sigma_calibration"]
     ref = c["reference"]
+    if c["n_with_sigma"] == 0:
+        return "\n".join(lines + ["", "No sigma: this model predicts no uncertainty."]) + "\n"
     lines += ["", "## Sigma calibration", "",
               f"Predictions matched to GT greedily by score at ellipse IoU >= {c['iou']:g}: {c['n_matched']} pairs "
               f"({c['n_with_sigma']} with sigma). z = |error| / sigma per parameter (theta error modulo pi). "
@@ -143,13 +153,13 @@ def main(argv: list[str] | None = None) -> int:
            "n_images": len(records), "n_ground_truth": int(sum(len(v) for v in gt.ellipses.values())),
            "n_predictions": len(results), "device": str(det.device), "torch_threads": torch.get_num_threads(),
            "batch_size": args.batch_size, "ms_per_image": 1000.0 * predict_s / max(len(records), 1),
-           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "paper": PAPER_ROWS[args.preset],
+           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "method": args.method, "paper": paper_row(args.preset, args.method),
            "sigma_calibration": calib}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out.with_suffix(".json"), doc)
     atomic_write_text(out.with_suffix(".md"), markdown(doc))
-    print(json.dumps({k: metrics.get(k) for k in PAPER_ROWS[args.preset]}, indent=1))
+    print(json.dumps({k: metrics.get(k) for k in doc["paper"]}, indent=1))
     print(f"{len(records)} images, {doc['ms_per_image']:.1f} ms/image; wrote {out.with_suffix('.json')}, "
           f"{out.with_suffix('.md')}", file=sys.stderr)
     return 0

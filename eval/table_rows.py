@@ -11,7 +11,7 @@ trains only the scales (the residuals are detached), so it does not change what 
 Profiles (the same budget for every row of a profile):
 
 * ``cpu``: what fits this project's 2-core CPU: AdamW (lr 1e-3, 100 warm-up iterations), batch 8,
-  ``CPU_ITERS`` iterations with the learning rate divided by 10 at 75 % and 92 %; the lean
+  ``CPU_ITERS[dataset]`` iterations with the learning rate divided by 10 at 75 % and 92 %; the lean
   ResNet-18 / 64-channel FPN of ``detector/configs/fruit_cpu.json``.
 * ``paper``: the paper's schedule (Sec. V-B), for a GPU: SGD with lr 1e-3; SOF 20,000 iterations
   then 10,000 at 1e-4; SOE lr divided by 5 every 20,000 iterations to 50,000. Batch 8, mixed
@@ -21,7 +21,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-CPU_ITERS = 800
+#: The cpu profile's budget per dataset (iterations of batch 8). SOE is far harder (every ellipse
+#: 30-60 % visible, same-tone clusters): 1,000 iterations reach AP_star 4 there, so it gets more.
+CPU_ITERS = {"sof": 800, "soe": 2400}
 
 
 @dataclass(frozen=True)
@@ -114,8 +116,8 @@ def profile_train_config(profile: str, dataset: str, row: TableRow) -> dict:
     model = {**_LEAN_MODEL, **row.model}
     if profile == "cpu":
         sched = {"optimizer": "adamw", "lr": 1e-3, "weight_decay": 1e-4, "warmup_iters": 100, "warmup_factor": 0.01,
-                 "lr_steps": [0.75, 0.92], "lr_gamma": 0.1, "max_iters": CPU_ITERS, "grad_clip_norm": 10.0,
-                 "val_every_iters": CPU_ITERS // 2, "checkpoint_every": 200}
+                 "lr_steps": [0.75, 0.92], "lr_gamma": 0.1, "max_iters": CPU_ITERS[dataset], "grad_clip_norm": 10.0,
+                 "val_every_iters": CPU_ITERS[dataset] // 2, "checkpoint_every": 200}
         if dataset == "soe":
             sched["cache_images"] = False  # 15,000 images: decode on the fly
     elif dataset == "sof":

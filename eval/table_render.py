@@ -126,8 +126,8 @@ def standard_table_md(rows: dict[str, dict]) -> str:
     for row in ROWS:
         if row.key in rows:
             s, m = rows[row.key]["standard"], rows[row.key]["metrics"]
-            lines.append(f"| {row.name}{'' if row.marks is None else ' ' + ''.join('ROA'[i] for i, x in enumerate(row.marks) if x)}"
-                         f"{' *' if row.key == 'ellipse_rcnn_star' else ''} | "
+            marks = "" if row.marks is None else "".join("ROA"[i] for i, x in enumerate(row.marks) if x)
+            lines.append(f"| {row.name}{' (' + marks + ')' if marks else ''} | "
                          + " | ".join(_fmt(s.get(k)) for k in STANDARD_COLUMNS) + f" | {_fmt(m.get('AP50:95'))} |")
     return "\n".join(lines)
 
@@ -242,7 +242,9 @@ def render_tables(profile: str, dataset: str, results: Path, runs: Path | None =
           "paper's -bbox detectors are box outputs of the same families).", "",
           "## Standard COCO AP", "", standard_table_md(rows), "",
           "Pixel IoU: the ellipses rasterised on the image (pixel centres), as the paper's Table fddbStandard.", "",
-          "## Training budget per row", "", budget_md(rows), ""]
+          "## Training budget per row", "", budget_md(rows), "",
+          "Wall time and test ms/image as they ran (other runs may have shared the machine); a quiet speed "
+          "benchmark is `scripts/bench_detector.py`.", ""]
     t3d = folder / "table_3d.json"
     if t3d.is_file():
         md += ["## 3D (Table 3D), the same-budget models", "", table_3d_md(json.loads(t3d.read_text())), "",

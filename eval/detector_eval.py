@@ -65,6 +65,15 @@ def command_line(argv: Sequence[str] | None = None) -> str:
     return " ".join(shlex.quote(str(a)) for a in [exe, *(sys.argv if argv is None else argv)])
 
 
+def subset_set(data: dict, max_images: int | None) -> dict:
+    """The first ``max_images`` images of a parsed COCO set and their annotations (all when None)."""
+    if max_images is None:
+        return data
+    images = data["images"][:max_images]
+    ids = {im["id"] for im in images}
+    return {**data, "images": images, "annotations": [a for a in data["annotations"] if a.get("image_id") in ids]}
+
+
 def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: float | None = None,
                 read_image=None, warmup: bool = True) -> tuple[list[dict], float]:
     """``(COCO results, seconds in detector.predict)`` for ``records`` (:class:`detector.dataset.ImageRecord`).

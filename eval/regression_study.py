@@ -126,7 +126,7 @@ def evaluate_study(runs: Path, out: Path, iters: int = STUDY_ITERS["cpu"], test_
     from detector.dataset import read_ellipse_coco
     from detector.inference import EllipseDetector
 
-    from .detector_eval import predict_set, sha256_prefix
+    from .detector_eval import predict_set, sha256_prefix, subset_set
     from .metrics import PRESETS, compute_metrics, parse_ground_truth
 
     strategies = list(STRATEGIES) if strategies is None else strategies
@@ -134,10 +134,8 @@ def evaluate_study(runs: Path, out: Path, iters: int = STUDY_ITERS["cpu"], test_
            "strategies": {k: v[0] for k, v in STRATEGIES.items()}, "results": {}, "samples": {}}
     for data_name, folder in DATA.items():
         set_path = Path(folder) / "test" / "annotations.json"
-        raw = json.loads(set_path.read_text())
-        raw = {**raw, "images": raw["images"][:test_images]}
+        raw = subset_set(json.loads(set_path.read_text()), test_images)
         keep_ids = {im["id"] for im in raw["images"]}
-        raw["annotations"] = [a for a in raw["annotations"] if a["image_id"] in keep_ids]
         gt = parse_ground_truth(raw, str(set_path))
         records = [r for r in read_ellipse_coco(set_path) if r.image_id in keep_ids]
         n_gt = int(sum(len(v) for v in gt.ellipses.values()))

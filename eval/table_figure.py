@@ -14,7 +14,7 @@ import numpy as np
 
 from .coco_io import write_png_atomic
 from .contact_sheet import draw_ellipse, tile_grid
-from .table_rows import ROWS
+from .table_rows import ROWS, row_by_key
 
 SCORE_THRESHOLD = 0.5
 PRED_COLOR = (255, 40, 220)
@@ -53,8 +53,7 @@ def qualitative_figure(rows: dict[str, dict], runs: Path, set_path: Path, out: P
             for e in preds.get(im["id"], []):
                 draw_ellipse(big, e, scale, PRED_COLOR, 1)
             if j == 0:
-                name = next(r.name + ("" if r.marks is None else " " + "".join("ROA"[i] for i, x in enumerate(r.marks) if x))
-                            for r in ROWS if r.key == key)
+                name = row_by_key(key).label
                 cv2.putText(big, name, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 3, cv2.LINE_AA)
                 cv2.putText(big, name, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(big)

@@ -126,8 +126,7 @@ def standard_table_md(rows: dict[str, dict]) -> str:
     for row in ROWS:
         if row.key in rows:
             s, m = rows[row.key]["standard"], rows[row.key]["metrics"]
-            marks = "" if row.marks is None else "".join("ROA"[i] for i, x in enumerate(row.marks) if x)
-            lines.append(f"| {row.name}{' (' + marks + ')' if marks else ''} | "
+            lines.append(f"| {row.name}{' (' + row.parts + ')' if row.parts else ''} | "
                          + " | ".join(_fmt(s.get(k)) for k in STANDARD_COLUMNS) + f" | {_fmt(m.get('AP50:95'))} |")
     return "\n".join(lines)
 
@@ -187,10 +186,9 @@ def plot_curves(rows: dict[str, dict], out: Path, title: str) -> None:
         if row.key not in rows:
             continue
         c = rows[row.key]["curves"]
-        label = row.name + ("" if row.marks is None else " " + "".join("ROA"[i] for i, x in enumerate(row.marks) if x))
-        ax1.plot(c["recall"], c["precision"], label=label)
+        ax1.plot(c["recall"], c["precision"], label=row.label)
         fppi = np.maximum(np.asarray(c["fppi"], float), 1e-3)
-        ax2.plot(fppi, c["miss_rate"], label=label)
+        ax2.plot(fppi, c["miss_rate"], label=row.label)
     iou = next(iter(rows.values()))["curves_iou"]
     ax1.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.01), title=f"precision-recall, ellipse IoU {iou}")
     ax2.set(xscale="log", yscale="log", xlabel="false positives per image", ylabel="miss rate", xlim=(1e-2, 10),

@@ -36,6 +36,16 @@ class TableRow:
     marks: tuple[bool, bool, bool] | None  # (R, O, A); None for the Mask R-CNN baselines ("--")
     model: dict = field(default_factory=dict)
 
+    @property
+    def parts(self) -> str:
+        """The R/O/A marks as letters ("ROA", "R", ""; "" for the Mask R-CNN baselines)."""
+        return "" if self.marks is None else "".join("ROA"[i] for i, x in enumerate(self.marks) if x)
+
+    @property
+    def label(self) -> str:
+        """The name with its parts, e.g. "Ellipse R-CNN- R" (figure legends)."""
+        return f"{self.name} {self.parts}" if self.parts else self.name
+
 
 _NO_CONCAT = {"concat_ellipse_features": False}
 

@@ -38,10 +38,6 @@ def run_dir(runs: Path, profile: str, dataset: str, key: str) -> Path:
     return runs / profile / dataset / key
 
 
-def weights_path(runs: Path, profile: str, dataset: str, key: str) -> Path:
-    return run_dir(runs, profile, dataset, key) / "model.safetensors"
-
-
 def selected_rows(rows: str | None) -> list[str]:
     """Row keys in training order (all when ``rows`` is None or "all"; else a comma list)."""
     if rows in (None, "", "all"):

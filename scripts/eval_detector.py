@@ -28,40 +28,28 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
+from eval.detector_eval import command_line, sha256_prefix, subset_set  # noqa: E402
 from quadric_slam.errors import InputError  # noqa: E402
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
 
 from eval.table_rows import DATASETS, ROW_KEYS, row_by_key  # noqa: E402
 
-PRESET_DATASET = {"sof": "sof", "soe": "soe"}
-
-
 def paper_row(preset: str, method: str) -> dict:
     """The paper's row of ``method`` in the preset's table (Table SOF "tab:ue" / SOE "tab:ellipse"),
     keyed as compute_metrics, percent."""
-    spec = DATASETS[PRESET_DATASET[preset]]
+    spec = DATASETS[preset]  # a dataset's key is its metric preset's name
     return dict(zip(spec["columns"], spec["paper"][method]))
 
 
 def paper_table(preset: str, method: str) -> str:
-    return f"{DATASETS[PRESET_DATASET[preset]]['table']}, {row_by_key(method).name} row"
-
-
-def subset_set(data: dict, max_images: int | None) -> dict:
-    """The first ``max_images`` images of a parsed COCO set and their annotations (all when None)."""
-    if max_images is None:
-        return data
-    images = data["images"][:max_images]
-    ids = {im["id"] for im in images}
-    return {**data, "images": images, "annotations": [a for a in data["annotations"] if a.get("image_id") in ids]}
+    return f"{DATASETS[preset]['table']}, {row_by_key(method).name} row"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, help="Ellipse R-CNN weights (.safetensors with its .json)")
     p.add_argument("--set", required=True, help="COCO+ellipse annotations.json of the test set")
-    p.add_argument("--preset", choices=sorted(PRESET_DATASET), default="sof", help="the paper's ranges and table (default sof)")
+    p.add_argument("--preset", choices=sorted(DATASETS), default="sof", help="the paper's ranges and table (default sof)")
     p.add_argument("--method", default="ellipse_rcnn", choices=[k for k in ROW_KEYS if k != "mask_rcnn_visible"],
                    help="the paper's row to compare with (default ellipse_rcnn)")
     p.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")

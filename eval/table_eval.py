@@ -11,7 +11,10 @@ For each row with weights in ``RUNS/PROFILE/DATASET/ROW/model.safetensors``:
   fddbStandard): ``AP50``, ``AP75``, ``AP50:95``;
 * precision-recall and miss-rate-vs-FPPI curves at the preset's default IoU (at most
   ``CURVE_POINTS`` points each);
-* the sigma calibration when the row predicts sigmas, and the training budget from its log.
+* the sigma calibration when the row predicts sigmas, and the training budget from its log;
+* for the rows whose box head regresses whole-object boxes (``WHOLE_BOX_ROWS``: Mask R-CNN+), the
+  box-IoU miss rate of those box outputs themselves (``box_output``: the paper's Mask R-CNN-bbox),
+  beside the MRbox of their ellipses' enclosing boxes.
 
 Writes ``RESULTS/PROFILE/DATASET/ROW.json``; a row whose result names the same weights (SHA-256)
 is not evaluated again.
@@ -24,12 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from quadric_slam.detection_metrics import Criteria, DetectionEvaluator, ellipse_mask_similarity
+from quadric_slam.detection_metrics import (Criteria, DetectionEvaluator, ImageDetections, box_iou_matrix,
+                                            ellipse_mask_similarity)
+from quadric_slam.ellipse import ellipse_bbox
 from quadric_slam.scene_io import atomic_write_json
 
 from .detector_eval import predict_set, sha256_prefix, sigma_calibration
-from .metrics import PRESETS, compute_metrics, image_detections, load_ground_truth, parse_predictions
-from .table_rows import DATASETS, row_by_key
+from .metrics import BOX_IOU_RANGE, PRESETS, compute_metrics, image_detections, load_ground_truth, parse_predictions
+from .table_rows import BOX_MR_COLUMNS, DATASETS, WHOLE_BOX_ROWS, row_by_key
 
 CURVE_POINTS = 200
 
@@ -52,6 +57,24 @@ def standard_metrics(gt, results: list[dict]) -> dict:
     m = compute_metrics(gt, results, (0.50, 0.95, 0.05), (45, 45, 1), 0.5, box_iou_range=None,
                         similarity=ellipse_mask_similarity)
     return {"AP50": m["AP@0.50"], "AP75": m["AP@0.75"], "AP50:95": m["AP_star"]}
+
+
+def box_output_mr(gt, results: list[dict]) -> dict:
+    """MRbox (percent; ``BOX_MR_COLUMNS``) of the results' own ``bbox`` outputs ``[x, y, w, h]``
+    against the GT ellipses' enclosing boxes, over box IoU 0.70:0.90 (Table bboxIoU); the
+    ellipses only carry the scores and the matching order."""
+    boxes: dict[int, list[list[float]]] = {}
+    for r in results:  # in results order, as parse_predictions groups the ellipses
+        x, y, w, h = (float(v) for v in r["bbox"])
+        boxes.setdefault(r["image_id"], []).append([x, y, x + w, y + h])
+
+    def output_box_similarity(im: ImageDetections) -> np.ndarray:
+        return box_iou_matrix(np.asarray(boxes.get(im.key, []), float).reshape(-1, 4),
+                              ellipse_bbox(np.asarray(im.gt_ellipses, float).reshape(-1, 5)))
+
+    m = compute_metrics(gt, results, BOX_IOU_RANGE, (45, 45, 1), BOX_IOU_RANGE[0], box_iou_range=None,
+                        similarity=output_box_similarity)
+    return {c: m[c.replace("MRbox", "MR")] for c in BOX_MR_COLUMNS}  # MRbox_star, MRbox@0.70, ...
 
 
 def training_summary(run: Path) -> dict:
@@ -113,6 +136,14 @@ def evaluate_rows(profile: str, dataset: str, keys: list[str], runs: Path, resul
             continue
         out = out_dir / f"{key}.json"
         if out.is_file() and json.loads(out.read_text()).get("weights_sha256") == sha256_prefix(weights):
+            doc = json.loads(out.read_text())
+            preds_path = run / "test_predictions.json"
+            if key in WHOLE_BOX_ROWS and "box_output" not in doc and preds_path.is_file():
+                # a result from before box outputs were scored: add them from the kept predictions
+                doc["box_output"] = box_output_mr(load_ground_truth(set_path), json.loads(preds_path.read_text()))
+                atomic_write_json(out, doc)
+                print(f"[tables] {dataset}/{key}: evaluated; box outputs scored now", flush=True)
+                continue
             print(f"[tables] {dataset}/{key}: evaluated, skipped", flush=True)
             continue
         print(f"[tables] {dataset}/{key}: evaluating on {set_path}", flush=True)
@@ -121,6 +152,8 @@ def evaluate_rows(profile: str, dataset: str, keys: list[str], runs: Path, resul
         doc.update({"row": key, "method": row.name, "marks": row.marks, "profile": profile, "dataset": dataset,
                     "training": training_summary(run),
                     "train_config": json.loads((run / "train_config.json").read_text())})
+        if key in WHOLE_BOX_ROWS:
+            doc["box_output"] = box_output_mr(load_ground_truth(set_path), preds)
         atomic_write_json(run / "test_predictions.json", preds)
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out, doc)

@@ -10,10 +10,12 @@ Reads ``RESULTS/PROFILE/DATASET/ROW.json`` (:mod:`eval.table_eval`) and writes, 
 * ``qualitative.png``: the same test images with each method's ellipses (when the run folders'
   ``test_predictions.json`` and the test images are there).
 
-The box table: the paper's "-bbox" detectors are box outputs; here each row's boxes are the
-enclosing boxes of its predicted whole-object ellipses, scored against the GT ellipses' boxes
-(``MRbox``), so Mask R-CNN-bbox is Mask R-CNN+'s (whole-object) detections, DeepParts-bbox and
-SENet-bbox those of the DeepParts+ and SENet+ rows.
+The box table (``MRbox``, against the GT ellipses' enclosing boxes): the paper's "-bbox" detectors
+are box outputs trained on whole-object boxes. Mask R-CNN-bbox is Mask R-CNN+'s box branch (whole
+boxes; trained jointly with its mask branch here), shown beside the enclosing boxes of Mask R-CNN+'s
+ellipses. The box heads of DeepParts+, SENet+ and Ellipse R-CNN regress the visible part, so their
+whole-object boxes are the enclosing boxes of their predicted ellipses (as the paper does for
+Ellipse R-CNN).
 """
 from __future__ import annotations
 
@@ -108,10 +110,16 @@ def ellipse_table_md(rows: dict[str, dict], dataset: str) -> str:
 def box_table_md(rows: dict[str, dict], dataset: str) -> str:
     head = "| Method | (boxes of) | | " + " | ".join(_header(k) for k in BOX_MR_COLUMNS) + " |"
     lines = [head, "|---|---|---|" + "|".join("---:" for _ in BOX_MR_COLUMNS) + "|"]
+    def cells(m: dict | None) -> str:
+        return " | ".join(_fmt(m.get(k)) if m else "–" for k in BOX_MR_COLUMNS)
+
     for name, key in BOX_TABLE_ROWS.items():
-        m = rows.get(key, {}).get("metrics")
-        ours = " | ".join(_fmt(m.get(k)) for k in BOX_MR_COLUMNS) if m else " | ".join("–" for _ in BOX_MR_COLUMNS)
-        lines.append(f"| {name} | {row_by_key(key).name} | ours | {ours} |")
+        doc = rows.get(key, {})
+        if "box_output" in doc:  # a box head on whole-object boxes: its own outputs are the -bbox detector
+            lines.append(f"| {name} | {row_by_key(key).name}, box head | ours | {cells(doc['box_output'])} |")
+            lines.append(f"| | {row_by_key(key).name}, ellipses | ours | {cells(doc['metrics'])} |")
+        else:
+            lines.append(f"| {name} | {row_by_key(key).name} | ours | {cells(doc.get('metrics'))} |")
         lines.append("| | | *paper* | " + " | ".join(f"*{v:.1f}*" for v in PAPER_BOX_MR[name][dataset]) + " |")
     if "mask_rcnn_visible" in rows:
         m = rows["mask_rcnn_visible"]["metrics"]
@@ -217,7 +225,8 @@ def render_tables(profile: str, dataset: str, results: Path, runs: Path | None =
            "rows": {k: {"method": v["method"], "marks": v["marks"], "metrics": {c: v["metrics"].get(c) for c in
                                                                                    spec["columns"]},
                         "paper": dict(zip(spec["columns"], spec["paper"][k])) if k in spec["paper"] else None,
-                        "box_mr": {c: v["metrics"].get(c) for c in BOX_MR_COLUMNS}, "standard": v["standard"],
+                        "box_mr": {c: v["metrics"].get(c) for c in BOX_MR_COLUMNS},
+                        "box_output_mr": v.get("box_output"), "standard": v["standard"],
                         "training": v["training"], "weights_sha256": v["weights_sha256"]}
                     for k, v in rows.items()},
            "ordering_checks": checks}
@@ -236,8 +245,10 @@ def render_tables(profile: str, dataset: str, results: Path, runs: Path | None =
           "criterion (degrees) at the default IoU.", "",
           "## Does each part help? (the paper's ordering, metric by metric)", "", checks_md(checks), "",
           "## Bounding-box miss rate (Table bboxIoU)", "", box_table_md(rows, dataset), "",
-          "Boxes: the enclosing boxes of each row's whole-object ellipses against the GT ellipses' boxes (the "
-          "paper's -bbox detectors are box outputs of the same families).", "",
+          "Boxes against the GT ellipses' enclosing boxes. \"box head\": the row's own box outputs (Mask R-CNN+'s "
+          "box branch regresses whole-object boxes: the paper's Mask R-CNN-bbox, here trained jointly with the "
+          "mask branch); \"ellipses\" and the other rows: the enclosing boxes of the predicted whole-object "
+          "ellipses (the other rows' box heads regress the visible part).", "",
           "## Standard COCO AP", "", standard_table_md(rows), "",
           "Pixel IoU: the ellipses rasterised on the image (pixel centres), as the paper's Table fddbStandard.", "",
           "## Training budget per row", "", budget_md(rows), "",

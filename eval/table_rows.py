@@ -22,8 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 #: The cpu profile's budget per dataset (iterations of batch 8). SOE is far harder (every ellipse
-#: 30-60 % visible, same-tone clusters): 1,000 iterations reach AP_star 4 there, so it gets more.
-CPU_ITERS = {"sof": 800, "soe": 2400}
+#: 30-60 % visible, same-tone clusters), so it gets 1.5x SOF's budget: 7 rows x 1,200 iterations is
+#: what two 1-thread queues on this 2-core CPU finish in about 1.5 hours.
+CPU_ITERS = {"sof": 800, "soe": 1200}
 
 
 @dataclass(frozen=True)
@@ -101,9 +102,13 @@ PAPER_BOX_MR = {
 }
 BOX_MR_COLUMNS = ("MRbox_star", "MRbox@0.70", "MRbox@0.80")
 
-#: Which model's whole-object boxes stand for each row of the box table (see eval.tables).
+#: Which model's whole-object boxes stand for each row of the box table (see eval.table_render).
 BOX_TABLE_ROWS = {"Mask R-CNN-bbox": "mask_rcnn_plus", "DeepParts-bbox": "deepparts_plus",
                   "SENet-bbox": "senet_plus", "Ellipse R-CNN": "ellipse_rcnn"}
+#: Rows whose box head regresses whole-object boxes: their own box outputs are scored too (the
+#: paper's Mask R-CNN-bbox is Mask R-CNN's box branch); every other row's box head regresses the
+#: visible part, so its whole-object boxes are the enclosing boxes of its ellipses.
+WHOLE_BOX_ROWS = ("mask_rcnn_plus",)
 
 DATASETS = {"sof": {"data": "data/fruit", "preset": "sof", "paper": PAPER_SOF, "columns": SOF_COLUMNS,
                     "table": "Table SOF (tab:ue)"},

@@ -75,7 +75,10 @@ def test_render_writes_the_tables_and_checks_the_ordering(tmp_path):
     folder.mkdir(parents=True)
     aps = {"mask_rcnn_plus": 20, "ellipse_rcnn_minus": 30, "ellipse_rcnn_minus_r": 25, "ellipse_rcnn": 40}
     for key, ap in aps.items():
-        (folder / f"{key}.json").write_text(json.dumps(_fake_row(key, ap)))
+        row = _fake_row(key, ap)
+        if key == "mask_rcnn_plus":  # its box head's own whole-object boxes
+            row["box_output"] = {"MRbox_star": 55.5, "MRbox@0.70": 44.4, "MRbox@0.80": 66.6}
+        (folder / f"{key}.json").write_text(json.dumps(row))
     mean = {"rotation_error_deg": 20.0, "position_error_cm": 1.5, "size_error_percent": 9.0}
     t3d = {"command": "eval_3d", "rows": [{"label": "Mask R-CNN+, 3 views", "summary": {
         "mean": mean, "recall": 0.9, "elongated_mean": {"long_axis_error_deg": 7.0}}}],
@@ -85,6 +88,8 @@ def test_render_writes_the_tables_and_checks_the_ordering(tmp_path):
     md = (folder / "table.md").read_text()
     assert "| Mask R-CNN+, 3 views | 20.0 | 1.50 | 9.0 | 7.0 | 90.0 % |" in md and "*37.2*" in md
     assert (folder / "curves.png").stat().st_size > 1000
+    assert "| Mask R-CNN-bbox | Mask R-CNN+, box head | ours | 55.5 | 44.4 | 66.6 |" in md
+    assert "| | Mask R-CNN+, ellipses | ours | 80.0 | 70.0 | 75.0 |" in md
     assert "*41.2*" in md and "not trained yet" in md  # the paper's row; DeepParts+ is missing
     checks = {(c["row"], c["base"]): c for c in doc["ordering_checks"]}
     # R made things worse in this fake: every metric lost, and said so
@@ -133,3 +138,26 @@ def test_study_matches_each_gt_to_the_best_covering_prediction():
     assert err["rel_a"][0] == pytest.approx(1 / 12)
     s = summarise(err, 2)
     assert s["n_matched"] == 1 and s["median_angle_error_deg"] == pytest.approx(np.degrees(0.1))
+
+
+def test_box_outputs_are_scored_by_their_own_boxes_not_the_ellipses():
+    from eval.metrics import compute_metrics, parse_ground_truth
+    from eval.table_eval import box_output_mr
+    from quadric_slam.ellipse import ellipse_bbox
+
+    images, anns, good_box, good_ellipse = [], [], [], []
+    for i in range(6):
+        e = [30.0 + 5 * i, 40.0, 14.0, 8.0, 0.4]
+        x0, y0, x1, y1 = (float(v) for v in ellipse_bbox(np.array([e]))[0])
+        images.append({"id": i + 1, "file_name": f"{i}.png", "width": 128, "height": 128})
+        anns.append({"id": i + 1, "image_id": i + 1, "category_id": 1, "ellipse": e, "bbox": [0, 0, 1, 1]})
+        # the GT ellipse's enclosing box with an ellipse elsewhere / the GT ellipse with a box elsewhere
+        good_box.append({"image_id": i + 1, "category_id": 1, "score": 0.9, "ellipse": [100.0, 100.0, 10.0, 6.0, 0.0],
+                         "bbox": [x0, y0, x1 - x0, y1 - y0]})
+        good_ellipse.append({"image_id": i + 1, "category_id": 1, "score": 0.9, "ellipse": e,
+                             "bbox": [90.0, 90.0, 20.0, 20.0]})
+    gt = parse_ground_truth({"images": images, "annotations": anns})
+    scored = box_output_mr(gt, good_box)
+    assert set(scored) == {"MRbox_star", "MRbox@0.70", "MRbox@0.80"} and scored["MRbox_star"] < 1.0
+    assert compute_metrics(gt, good_box)["MRbox_star"] > 99.0  # its ellipses' boxes miss every object
+    assert box_output_mr(gt, good_ellipse)["MRbox_star"] > 99.0

@@ -1,5 +1,9 @@
-"""Detector evaluation helpers: timed prediction on a COCO+ellipse set and sigma calibration.
+"""Detector evaluation helpers: a test set's records, timed prediction on it, the preset's
+metrics, and sigma calibration.
 
+* :func:`load_test_set` reads a COCO+ellipse set (optionally its first N images) as the
+  validated ground truth and the detector's image records, the same images in both.
+* :func:`preset_metrics` computes the paper's metrics with a preset's ranges.
 * :func:`predict_set` runs an :class:`detector.inference.EllipseDetector` over a
   set's images in batches and returns the COCO results form with ``ellipse``
   and ``sigma`` (as ``python -m detector evaluate``) plus the detector's own
@@ -33,7 +37,7 @@ import numpy as np
 from quadric_slam.ellipse import abs_angle_difference, normalize_ellipses
 from quadric_slam.iou import ellipse_iou_matrix
 
-from .metrics import GroundTruthSet
+from .metrics import PRESETS, GroundTruthSet, _read_json, compute_metrics, parse_ground_truth
 
 PARAMETERS = ("cx", "cy", "a", "b", "theta")
 
@@ -72,6 +76,25 @@ def subset_set(data: dict, max_images: int | None) -> dict:
     images = data["images"][:max_images]
     ids = {im["id"] for im in images}
     return {**data, "images": images, "annotations": [a for a in data["annotations"] if a.get("image_id") in ids]}
+
+
+def load_test_set(set_path: str | os.PathLike, max_images: int | None = None) -> tuple[dict, GroundTruthSet, list]:
+    """``(parsed COCO dict, ground truth, image records)`` of a COCO+ellipse set, limited to its first
+    ``max_images`` images (all when None); raises :class:`quadric_slam.errors.InputError` on bad input."""
+    from detector.dataset import read_ellipse_coco
+
+    raw = subset_set(_read_json(set_path), max_images)
+    gt = parse_ground_truth(raw, str(set_path))
+    keep = set(gt.image_ids)
+    return raw, gt, [r for r in read_ellipse_coco(set_path) if r.image_id in keep]
+
+
+def preset_metrics(gt: GroundTruthSet, results: list[dict], preset: str, **kwargs) -> dict:
+    """:func:`eval.metrics.compute_metrics` with the ranges of ``PRESETS[preset]`` (``kwargs``: e.g.
+    ``box_iou_range=None``)."""
+    s = PRESETS[preset]
+    return compute_metrics(gt, results, s["iou_range"], s["angle_range_deg"], s["default_iou"],
+                           mr_angle_range_deg=s["mr_angle_range_deg"], **kwargs)
 
 
 def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: float | None = None,

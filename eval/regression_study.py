@@ -123,21 +123,16 @@ def summarise(err: dict[str, np.ndarray], n_gt: int) -> dict:
 
 def evaluate_study(runs: Path, out: Path, iters: int = STUDY_ITERS["cpu"], test_images: int = TEST_IMAGES,
                    strategies: list[str] | None = None) -> dict:
-    from detector.dataset import read_ellipse_coco
     from detector.inference import EllipseDetector
 
-    from .detector_eval import predict_set, sha256_prefix, subset_set
-    from .metrics import PRESETS, compute_metrics, parse_ground_truth
+    from .detector_eval import load_test_set, predict_set, preset_metrics, sha256_prefix
 
     strategies = list(STRATEGIES) if strategies is None else strategies
     doc = {"iterations": iters, "match_iou": MATCH_IOU, "test_images": test_images,
            "strategies": {k: v[0] for k, v in STRATEGIES.items()}, "results": {}, "samples": {}}
     for data_name, folder in DATA.items():
         set_path = Path(folder) / "test" / "annotations.json"
-        raw = subset_set(json.loads(set_path.read_text()), test_images)
-        keep_ids = {im["id"] for im in raw["images"]}
-        gt = parse_ground_truth(raw, str(set_path))
-        records = [r for r in read_ellipse_coco(set_path) if r.image_id in keep_ids]
+        raw, gt, records = load_test_set(set_path, test_images)
         n_gt = int(sum(len(v) for v in gt.ellipses.values()))
         for key in strategies:
             weights = runs / data_name / key / "model.safetensors"
@@ -147,9 +142,7 @@ def evaluate_study(runs: Path, out: Path, iters: int = STUDY_ITERS["cpu"], test_
             det = EllipseDetector.load(weights)
             results, _ = predict_set(det, records, 8)
             err = matched_errors(raw["annotations"], results)
-            s = PRESETS["soe"]
-            m = compute_metrics(gt, results, s["iou_range"], s["angle_range_deg"], s["default_iou"],
-                                mr_angle_range_deg=s["mr_angle_range_deg"], box_iou_range=None)
+            m = preset_metrics(gt, results, "soe", box_iou_range=None)
             summary = summarise(err, n_gt)
             summary.update({"AP_star": m["AP_star"], "AP@0.75": m["AP@0.75"], "AP_theta_star": m["AP_theta_star"],
                             "weights_sha256": sha256_prefix(weights)})

@@ -32,7 +32,7 @@ from quadric_slam.detection_metrics import (Criteria, DetectionEvaluator, ImageD
 from quadric_slam.ellipse import ellipse_bbox
 from quadric_slam.scene_io import atomic_write_json
 
-from .detector_eval import predict_set, sha256_prefix, sigma_calibration
+from .detector_eval import load_test_set, predict_set, preset_metrics, sha256_prefix, sigma_calibration
 from .metrics import BOX_IOU_RANGE, PRESETS, compute_metrics, image_detections, load_ground_truth, parse_predictions
 from .table_rows import BOX_MR_COLUMNS, DATASETS, WHOLE_BOX_ROWS, row_by_key
 
@@ -96,21 +96,19 @@ def training_summary(run: Path) -> dict:
     return out
 
 
-def evaluate_row(weights: Path, set_path: Path, preset: str, batch_size: int = 8) -> tuple[dict, list[dict]]:
-    """The result document of one row's weights on a test set, and its predictions."""
-    from detector.dataset import read_ellipse_coco
+def evaluate_row(weights: Path, set_path: Path, preset: str, batch_size: int = 8,
+                 box_outputs: bool = False) -> tuple[dict, list[dict]]:
+    """The result document of one row's weights on a test set, and its predictions; with
+    ``box_outputs`` also the MRbox of the detector's own boxes (``box_output``, :func:`box_output_mr`)."""
     from detector.inference import EllipseDetector
 
-    gt = load_ground_truth(set_path)
-    keep = set(gt.image_ids)
-    records = [r for r in read_ellipse_coco(set_path) if r.image_id in keep]
+    _, gt, records = load_test_set(set_path)
     det = EllipseDetector.load(weights)
     t0 = time.perf_counter()
     results, predict_s = predict_set(det, records, batch_size)
     wall = time.perf_counter() - t0
     s = PRESETS[preset]
-    metrics = compute_metrics(gt, results, s["iou_range"], s["angle_range_deg"], s["default_iou"],
-                              mr_angle_range_deg=s["mr_angle_range_deg"])
+    metrics = preset_metrics(gt, results, preset)
     doc = {"weights": str(weights), "weights_sha256": sha256_prefix(weights), "set": str(set_path),
            "preset": preset, "n_images": len(records), "n_predictions": len(results),
            "ms_per_image": 1000.0 * predict_s / max(len(records), 1), "predict_wall_s": wall,
@@ -118,6 +116,8 @@ def evaluate_row(weights: Path, set_path: Path, preset: str, batch_size: int = 8
            "curves_iou": s["default_iou"], "curves": curves_at(gt, results, s["default_iou"])}
     if any("sigma" in r for r in results):
         doc["sigma_calibration"] = sigma_calibration(gt, results, s["default_iou"])
+    if box_outputs:
+        doc["box_output"] = box_output_mr(gt, results)
     return doc, results
 
 
@@ -147,13 +147,11 @@ def evaluate_rows(profile: str, dataset: str, keys: list[str], runs: Path, resul
             print(f"[tables] {dataset}/{key}: evaluated, skipped", flush=True)
             continue
         print(f"[tables] {dataset}/{key}: evaluating on {set_path}", flush=True)
-        doc, preds = evaluate_row(weights, set_path, preset, batch_size)
+        doc, preds = evaluate_row(weights, set_path, preset, batch_size, box_outputs=key in WHOLE_BOX_ROWS)
         row = row_by_key(key)
         doc.update({"row": key, "method": row.name, "marks": row.marks, "profile": profile, "dataset": dataset,
                     "training": training_summary(run),
                     "train_config": json.loads((run / "train_config.json").read_text())})
-        if key in WHOLE_BOX_ROWS:
-            doc["box_output"] = box_output_mr(load_ground_truth(set_path), preds)
         atomic_write_json(run / "test_predictions.json", preds)
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out, doc)

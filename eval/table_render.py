@@ -158,7 +158,6 @@ def budget_md(rows: dict[str, dict]) -> str:
 def checks_md(checks: list[dict]) -> str:
     lines = []
     for c in checks:
-        better = [k for k, v in c["per_metric"].items() if v["better"]]
         worse = [k for k, v in c["per_metric"].items() if v["better"] is False]
         lines.append(f"- **{c['part']}** ({row_by_key(c['row']).name} `{c['row']}` vs `{c['base']}`): better on "
                      f"{c['wins']} of {c['of']} metrics"

@@ -22,7 +22,7 @@ def ellipsoids_mesh(ellipsoids: Sequence[Ellipsoid], colors: np.ndarray | None =
                     subdivisions: int = ICOSPHERE_SUBDIVISIONS) -> trimesh.Trimesh:
     """One mesh holding every ellipsoid; ``colors`` (N, 3) uint8 per object (default grey)."""
     unit = trimesh.creation.icosphere(subdivisions=subdivisions)
-    nv, nf = len(unit.vertices), len(unit.faces)
+    nv = len(unit.vertices)
     n = len(ellipsoids)
     if n == 0:
         return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)

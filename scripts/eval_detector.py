@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eval.detector_eval import command_line, sha256_prefix, subset_set  # noqa: E402
+from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
 from quadric_slam.errors import InputError  # noqa: E402
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
 
@@ -115,16 +115,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from detector.dataset import read_ellipse_coco
     from detector.inference import EllipseDetector
-    from eval.detector_eval import predict_set, sigma_calibration
-    from eval.metrics import PRESETS, _read_json, compute_metrics, parse_ground_truth
+    from eval.detector_eval import load_test_set, predict_set, preset_metrics, sigma_calibration
+    from eval.metrics import PRESETS
 
     try:
-        data = subset_set(_read_json(args.set), args.max_images)
-        gt = parse_ground_truth(data, args.set)
-        keep = set(gt.image_ids)
-        records = [r for r in read_ellipse_coco(args.set) if r.image_id in keep]
+        _, gt, records = load_test_set(args.set, args.max_images)
         det = EllipseDetector.load(args.weights, args.device)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -133,8 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     results, predict_s = predict_set(det, records, args.batch_size)
     wall = time.perf_counter() - t0
     s = PRESETS[args.preset]
-    metrics = compute_metrics(gt, results, s["iou_range"], s["angle_range_deg"], s["default_iou"],
-                              mr_angle_range_deg=s["mr_angle_range_deg"])
+    metrics = preset_metrics(gt, results, args.preset)
     calib = sigma_calibration(gt, results, args.calib_iou)
     doc = {"command": command_line(), "weights": str(args.weights), "weights_sha256": sha256_prefix(args.weights),
            "weights_metadata": det.metadata, "set": str(args.set), "preset": args.preset, "preset_ranges": s,

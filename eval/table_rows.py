@@ -110,10 +110,13 @@ BOX_TABLE_ROWS = {"Mask R-CNN-bbox": "mask_rcnn_plus", "DeepParts-bbox": "deeppa
 #: visible part, so its whole-object boxes are the enclosing boxes of its ellipses.
 WHOLE_BOX_ROWS = ("mask_rcnn_plus",)
 
+#: Per dataset: its folder, metrics preset, the paper's rows, and ``rows``: what "all rows" trains
+#: (the paper's rows of that table; the appendix's Mask R-CNN* on the fruit scenes only).
 DATASETS = {"sof": {"data": "data/fruit", "preset": "sof", "paper": PAPER_SOF, "columns": SOF_COLUMNS,
-                    "table": "Table SOF (tab:ue)"},
+                    "table": "Table SOF (tab:ue)", "rows": TRAIN_ORDER},
             "soe": {"data": "data/soe", "preset": "soe", "paper": PAPER_SOE, "columns": SOE_COLUMNS,
-                    "table": "Table SOE (tab:ellipse)"}}
+                    "table": "Table SOE (tab:ellipse)",
+                    "rows": tuple(k for k in TRAIN_ORDER if k in PAPER_SOE)}}
 
 # fields shared by both profiles (the lean network of detector/configs/fruit_cpu.json)
 _LEAN_MODEL = {"box_batch_size_per_image": 64, "rpn_pre_nms_top_n_train": 300, "rpn_post_nms_top_n_train": 150}

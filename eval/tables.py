@@ -28,7 +28,7 @@ from pathlib import Path
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import atomic_write_json
 
-from .table_rows import DATASETS, ROW_KEYS, TRAIN_ORDER, profile_train_config, row_by_key
+from .table_rows import DATASETS, ROW_KEYS, profile_train_config, row_by_key
 
 DEFAULT_RUNS = Path("runs/tables")
 DEFAULT_RESULTS = Path("results/tables")
@@ -38,10 +38,11 @@ def run_dir(runs: Path, profile: str, dataset: str, key: str) -> Path:
     return runs / profile / dataset / key
 
 
-def selected_rows(rows: str | None) -> list[str]:
-    """Row keys in training order (all when ``rows`` is None or "all"; else a comma list)."""
+def selected_rows(rows: str | None, dataset: str = "sof") -> list[str]:
+    """Row keys in training order: the dataset's rows (``DATASETS[dataset]["rows"]``) when ``rows`` is
+    None or "all"; else the comma list ``rows``."""
     if rows in (None, "", "all"):
-        return list(TRAIN_ORDER)
+        return list(DATASETS[dataset]["rows"])
     keys = [k.strip() for k in rows.split(",") if k.strip()]
     for k in keys:
         row_by_key(k)
@@ -102,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("step", choices=("train", "evaluate", "render", "all"))
     ap.add_argument("--profile", default="cpu", choices=("cpu", "paper"))
     ap.add_argument("--dataset", default="sof", choices=tuple(DATASETS), help="sof (fruit scenes) or soe")
-    ap.add_argument("--rows", default="all", help=f"comma list of rows (default all: {', '.join(ROW_KEYS)})")
+    ap.add_argument("--rows", default="all",
+                    help=f"comma list of rows (default all: {', '.join(ROW_KEYS)}; on soe the paper's seven)")
     ap.add_argument("--data", default=None, help="dataset folder (default: the dataset's data/ folder)")
     ap.add_argument("--runs", default=str(DEFAULT_RUNS), help="folder of the training runs")
     ap.add_argument("--results", default=str(DEFAULT_RESULTS), help="folder of the evaluated rows and tables")
@@ -124,7 +126,7 @@ def _default_nproc() -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        keys = selected_rows(args.rows)
+        keys = selected_rows(args.rows, args.dataset)
         data = Path(args.data or DATASETS[args.dataset]["data"])
         for split in ("train", "test"):
             if not (data / split / "annotations.json").is_file():

@@ -33,6 +33,9 @@ def test_rows_are_the_paper_ablations():
     assert senet["attention"] and not senet["occlusion_head"]
     assert not row_by_key("ellipse_rcnn_minus").model["refine_region"]
     assert set(TRAIN_ORDER) == {r.key for r in ROWS}
+    assert tables.selected_rows("all", "sof") == list(TRAIN_ORDER)
+    assert tables.selected_rows(None, "soe") == [k for k in TRAIN_ORDER if k != "mask_rcnn_visible"]
+    assert tables.selected_rows("senet_plus,ellipse_rcnn", "soe") == ["senet_plus", "ellipse_rcnn"]
     for paper, cols in ((PAPER_SOF, SOF_COLUMNS), (PAPER_SOE, SOE_COLUMNS)):
         assert all(len(v) == len(cols) for v in paper.values())
         assert paper["ellipse_rcnn"][0] > paper["mask_rcnn_plus"][0]

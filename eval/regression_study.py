@@ -41,8 +41,9 @@ from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .table_rows import _COMMON, _LEAN_MODEL
 
-#: Training iterations of every strategy, per profile (as eval.tables: cpu fits this machine).
-STUDY_ITERS = {"cpu": 300, "paper": 20000}
+#: Training iterations of every strategy, per profile and data set (as eval.tables: cpu fits this
+#: machine). The occluded SOE set learns far slower: at 300 iterations no strategy reached AP_star 1 %.
+STUDY_ITERS = {"cpu": {"unoccluded": 300, "occluded": 800}, "paper": {"unoccluded": 20000, "occluded": 20000}}
 MATCH_IOU = 0.5
 TEST_IMAGES = 300
 
@@ -61,12 +62,21 @@ STRATEGIES = {
 DATA = {"unoccluded": "data/soe_separated", "occluded": "data/soe"}
 
 
-def study_train_config(strategy: str, iters: int = STUDY_ITERS["cpu"]) -> dict:
+def study_train_config(strategy: str, iters: int = STUDY_ITERS["cpu"]["unoccluded"]) -> dict:
     """TrainConfig dict of one strategy (the tables' cpu schedule at ``iters`` iterations)."""
     sched = {"optimizer": "adamw", "lr": 1e-3, "weight_decay": 1e-4, "warmup_iters": 50, "warmup_factor": 0.01,
              "lr_steps": [0.75, 0.92], "lr_gamma": 0.1, "max_iters": iters, "grad_clip_norm": 10.0,
              "val_every_iters": 0, "val_every_epochs": 1000, "checkpoint_every": 100, "cache_images": False}
     return {**_COMMON, **sched, "model": {**_LEAN_MODEL, **_BASE, **STRATEGIES[strategy][1]}}
+
+
+def _iterations_text(iterations) -> str:
+    """The budget as text: "300 iterations", or "300 iterations (unoccluded); 800 iterations (occluded)"."""
+    if isinstance(iterations, int):
+        return f"{iterations} iterations"
+    if len(set(iterations.values())) == 1:
+        return f"{next(iter(iterations.values()))} iterations"
+    return "; ".join(f"{n} iterations ({d})" for d, n in iterations.items())
 
 
 def _xyxy(bbox) -> list[float]:
@@ -121,7 +131,7 @@ def summarise(err: dict[str, np.ndarray], n_gt: int) -> dict:
             "median_rel_error_a": med(err["rel_a"]), "median_rel_error_b": med(err["rel_b"])}
 
 
-def evaluate_study(runs: Path, out: Path, iters: int = STUDY_ITERS["cpu"], test_images: int = TEST_IMAGES,
+def evaluate_study(runs: Path, out: Path, iters: dict[str, int] = STUDY_ITERS["cpu"], test_images: int = TEST_IMAGES,
                    strategies: list[str] | None = None) -> dict:
     from detector.inference import EllipseDetector
 
@@ -201,7 +211,7 @@ def render_study(doc: dict, out: Path) -> None:
 
     lines = ["# Fig. 7 study: ellipse-regression strategies", "",
              "Command: `make tables` (or `python -m eval regression-study all`). "
-             f"Every strategy: {doc['iterations']} iterations of batch 8 from random initialisation (the tables' cpu "
+             f"Every strategy: {_iterations_text(doc['iterations'])} of batch 8 from random initialisation (the tables' cpu "
              f"schedule); tested on the first {doc['test_images']} test images of each set; GT matched to the "
              f"prediction whose visible box overlaps most (box IoU >= {doc['match_iou']}).", "",
              "| strategy | | data | matched / GT | median angle error (deg) | angle error > 10° | median rel. error a | "
@@ -228,15 +238,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", default=None, help="run folders (default runs/regression_study/PROFILE)")
     ap.add_argument("--out", default=None,
                     help="output stem (.json, .md, .png; default results/tables/PROFILE/regression_study)")
-    ap.add_argument("--iters", type=int, default=None, help="training iterations per strategy (default: the profile's)")
+    ap.add_argument("--iters", type=int, default=None,
+                    help="training iterations per strategy on both sets (default: the profile's, per set)")
     ap.add_argument("--strategies", default="abcde", help="which of a-e (default all)")
     ap.add_argument("--test-images", type=int, default=TEST_IMAGES, help="test images per set")
     args = ap.parse_args(argv)
     runs = Path(args.runs or f"runs/regression_study/{args.profile}")
     out = Path(args.out or f"results/tables/{args.profile}/regression_study")
-    args.iters = args.iters or STUDY_ITERS[args.profile]
+    iters = {d: args.iters for d in DATA} if args.iters else STUDY_ITERS[args.profile]
     strategies = [k for k in STRATEGIES if k in args.strategies]
-    if not strategies or args.iters < 1 or args.test_images < 1:
+    if not strategies or min(iters.values()) < 1 or args.test_images < 1:
         ap.error("--strategies needs some of a-e; --iters and --test-images must be >= 1")
     try:
         for data_name, folder in DATA.items():
@@ -248,13 +259,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.step in ("train", "all"):
             from .tables import train_runs
 
-            jobs = [(f"study {d}/{k}", runs / d / k, study_train_config(k, args.iters), Path(DATA[d]))
+            jobs = [(f"study {d}/{k}", runs / d / k, study_train_config(k, iters[d]), Path(DATA[d]))
                     for d in DATA for k in strategies]
             rc = train_runs(jobs)
             if rc:
                 return rc
         if args.step in ("evaluate", "all"):
-            doc = evaluate_study(runs, out, args.iters, args.test_images, strategies)
+            doc = evaluate_study(runs, out, iters, args.test_images, strategies)
         else:
             doc = None
         if args.step in ("render", "all"):

@@ -110,6 +110,7 @@ def ellipse_table_md(rows: dict[str, dict], dataset: str) -> str:
 def box_table_md(rows: dict[str, dict], dataset: str) -> str:
     head = "| Method | (boxes of) | | " + " | ".join(_header(k) for k in BOX_MR_COLUMNS) + " |"
     lines = [head, "|---|---|---|" + "|".join("---:" for _ in BOX_MR_COLUMNS) + "|"]
+
     def cells(m: dict | None) -> str:
         return " | ".join(_fmt(m.get(k)) if m else "–" for k in BOX_MR_COLUMNS)
 

@@ -135,16 +135,16 @@ def evaluate_rows(profile: str, dataset: str, keys: list[str], runs: Path, resul
             print(f"[tables] {dataset}/{key}: not trained yet, not evaluated", flush=True)
             continue
         out = out_dir / f"{key}.json"
-        if out.is_file() and json.loads(out.read_text()).get("weights_sha256") == sha256_prefix(weights):
-            doc = json.loads(out.read_text())
+        old = json.loads(out.read_text()) if out.is_file() else None
+        if old is not None and old.get("weights_sha256") == sha256_prefix(weights):
             preds_path = run / "test_predictions.json"
-            if key in WHOLE_BOX_ROWS and "box_output" not in doc and preds_path.is_file():
+            if key in WHOLE_BOX_ROWS and "box_output" not in old and preds_path.is_file():
                 # a result from before box outputs were scored: add them from the kept predictions
-                doc["box_output"] = box_output_mr(load_ground_truth(set_path), json.loads(preds_path.read_text()))
-                atomic_write_json(out, doc)
+                old["box_output"] = box_output_mr(load_ground_truth(set_path), json.loads(preds_path.read_text()))
+                atomic_write_json(out, old)
                 print(f"[tables] {dataset}/{key}: evaluated; box outputs scored now", flush=True)
-                continue
-            print(f"[tables] {dataset}/{key}: evaluated, skipped", flush=True)
+            else:
+                print(f"[tables] {dataset}/{key}: evaluated, skipped", flush=True)
             continue
         print(f"[tables] {dataset}/{key}: evaluating on {set_path}", flush=True)
         doc, preds = evaluate_row(weights, set_path, preset, batch_size, box_outputs=key in WHOLE_BOX_ROWS)

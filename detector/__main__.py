@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, positive_float
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -39,7 +39,7 @@ def _detect(args: argparse.Namespace) -> int:
     for start in range(0, len(paths), args.batch_size):
         chunk = paths[start:start + args.batch_size]
         preds = det.predict([read_image_rgb(p) for p in chunk], batch_size=args.batch_size,
-                            score_thresh=args.score_thresh)
+                            score_thresh=args.score_thresh, scale=args.scale, fruit_px=args.fruit_px)
         for p, pred in zip(chunk, preds):
             sig = pred["sigmas"]
             out[p.name] = [Detection(ellipse=pred["ellipses"][k], score=float(pred["scores"][k]),
@@ -52,15 +52,17 @@ def _detect(args: argparse.Namespace) -> int:
     return 0
 
 
-def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None) -> list[dict]:
+def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None,
+                        scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
     """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``, ``sigma``)."""
     from .dataset import read_ellipse_coco, read_image_rgb
 
-    records = read_ellipse_coco(annotations)
+    records = read_ellipse_coco(annotations, require_ellipse=False)
     results: list[dict] = []
     for start in range(0, len(records), batch_size):
         chunk = records[start:start + batch_size]
-        preds = det.predict([read_image_rgb(r.path) for r in chunk], batch_size=batch_size, score_thresh=score_thresh)
+        preds = det.predict([read_image_rgb(r.path) for r in chunk], batch_size=batch_size, score_thresh=score_thresh,
+                            scale=scale, fruit_px=fruit_px)
         for rec, pred in zip(chunk, preds):
             for k in range(len(pred["scores"])):
                 x0, y0, x1, y1 = (float(v) for v in pred["visible_boxes"][k])
@@ -78,7 +80,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .inference import EllipseDetector
 
     det = EllipseDetector.load(args.weights, args.device)
-    results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh)
+    results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh, args.scale, args.fruit_px)
     atomic_write_json(args.out, results)
     print(f"{len(results)} predictions -> {args.out}  (score with: python -m eval metrics --gt {args.set} --pred {args.out})")
     return 0
@@ -103,9 +105,27 @@ def build_parser() -> argparse.ArgumentParser:
     for p in (d, e):
         p.add_argument("--weights", default=None, help="weights .safetensors (its .json beside it); default: shipped fruit weights")
         p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-        p.add_argument("--batch-size", type=int, default=8)
-        p.add_argument("--score-thresh", type=float, default=None)
+        p.add_argument("--batch-size", type=positive_int, default=8,
+                       help="images (or tiles of a large image) per forward pass (default 8; lower it to save memory)")
+        p.add_argument("--score-thresh", type=float, default=None,
+                       help="keep detections with at least this score (default: the model's own, 0.05)")
+        size = p.add_mutually_exclusive_group()
+        size.add_argument("--scale", type=positive_float, default=None,
+                          help="working scale (model px per image px); default: chosen per image from probe passes")
+        size.add_argument("--fruit-px", type=positive_float, default=None,
+                          help="typical object diameter in the images (px); sets the working scale")
     return ap
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:

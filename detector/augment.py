@@ -65,6 +65,18 @@ class Sample:
     boxes: np.ndarray
     ellipses: np.ndarray
     masks: np.ndarray | None = None
+    angle_known: np.ndarray | None = None  # (N,) bool: orientation defined (False for circles); None = all
+
+
+def _transform_known_ellipses(ellipses: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """:func:`transform_ellipses` on the finite rows; NaN rows (box-only objects) stay NaN."""
+    e = np.asarray(ellipses, float).reshape(-1, 5)
+    ok = np.isfinite(e).all(axis=1)
+    if ok.all():
+        return transform_ellipses(e, a)
+    out = np.full_like(e, np.nan)
+    out[ok] = transform_ellipses(e[ok], a)
+    return out
 
 
 # ----------------------------------------------------------------------------- affine maps
@@ -216,7 +228,7 @@ def apply_affine(sample: Sample, a: np.ndarray, dst_w: int, dst_h: int,
     else:
         image = cv2.warpAffine(sample.image, a, (dst_w, dst_h), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=(p.fill,) * 3)
-    ellipses = transform_ellipses(sample.ellipses, a)
+    ellipses = _transform_known_ellipses(sample.ellipses, a)
     det = abs(np.linalg.det(a[:, :2]))
     if sample.masks is not None and len(sample.ellipses):
         masks = sample.masks.copy() if identity else _warp_masks(sample.masks, a, dst_w, dst_h)
@@ -231,7 +243,8 @@ def apply_affine(sample: Sample, a: np.ndarray, dst_w: int, dst_h: int,
         after = (boxes[:, 2] - boxes[:, 0]).clip(0) * (boxes[:, 3] - boxes[:, 1]).clip(0)
     keep = (after >= p.min_visible_pixels) & (after >= p.min_visible_fraction * before)
     return Sample(image=image, boxes=boxes[keep], ellipses=ellipses[keep],
-                  masks=None if masks is None else masks[keep])
+                  masks=None if masks is None else masks[keep],
+                  angle_known=None if sample.angle_known is None else np.asarray(sample.angle_known, bool)[keep])
 
 
 def augment_sample(sample: Sample, rng: np.random.Generator, image_size: int,

@@ -47,13 +47,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.models.detection.transform import GeneralizedRCNNTransform, resize_boxes
+from torchvision.models.detection.transform import resize_boxes
 from torchvision.ops import MultiScaleRoIAlign
 
 from quadric_slam.errors import GeometryError
 
 from .config import ModelConfig
-from .model import IMAGE_MEAN, IMAGE_STD, _check_targets, build_backbone, build_model, build_rpn
+from .model import IMAGE_MEAN, IMAGE_STD, InputTransform, _check_targets, build_backbone, build_model, build_rpn
 from .mvee import DEFAULT_TOLERANCE, masks_to_ellipses
 
 ELLIPSE_RCNN = "ellipse_rcnn"
@@ -128,6 +128,8 @@ def whole_object_targets(target: dict[str, Tensor], width: int, height: int) -> 
     masks = rasterize_ellipses(ellipses, width, height)
     keep = ((boxes[:, 2] - boxes[:, 0]) > MIN_TARGET_BOX_SIDE) & ((boxes[:, 3] - boxes[:, 1]) > MIN_TARGET_BOX_SIDE)
     keep &= masks.flatten(1).any(dim=1)
+    if "ellipse_known" in target:  # box-only annotations have no whole object to learn
+        keep &= target["ellipse_known"]
     return {"boxes": boxes[keep], "labels": target["labels"][keep], "masks": masks[keep].to(torch.uint8)}
 
 
@@ -181,7 +183,7 @@ def paste_masks_pixel_centres(masks: Tensor, boxes: Tensor, image_size: tuple[in
     return pasted * inside[:, None].to(pasted.dtype)
 
 
-class PixelCentreTransform(GeneralizedRCNNTransform):
+class PixelCentreTransform(InputTransform):
     """torchvision's resize/normalise transform whose ``postprocess`` pastes masks with
     :func:`paste_masks_pixel_centres` (boxes mapped back as torchvision does)."""
 
@@ -223,7 +225,7 @@ class MaskRCNNEllipseBaseline(nn.Module):
         roi = config.box_roi_size
         self.mask_rcnn = MaskRCNN(
             backbone, num_classes=None,
-            min_size=config.image_size, max_size=config.image_size, image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
+            min_size=max(1, config.image_size), max_size=max(1, config.image_size), image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
             box_roi_pool=MultiScaleRoIAlign(names, roi, 2),
             box_head=TwoMLPHead(ch * roi * roi, config.representation_size),
             box_predictor=FastRCNNPredictor(config.representation_size, config.num_classes),
@@ -237,7 +239,7 @@ class MaskRCNNEllipseBaseline(nn.Module):
         )
         # the RPN exactly as Ellipse R-CNN's (anchors, proposal counts, sampling)
         self.mask_rcnn.rpn = build_rpn(config, ch, len(names) + 1)
-        self.mask_rcnn.transform = PixelCentreTransform(config.image_size, config.image_size, IMAGE_MEAN, IMAGE_STD)
+        self.mask_rcnn.transform = PixelCentreTransform(config.image_size)
 
     def convert_targets(self, images: list[Tensor], targets: list[dict[str, Tensor]]) -> list[dict[str, Tensor]]:
         """Our targets -> torchvision Mask R-CNN targets (whole or visible regions), per image."""

@@ -41,7 +41,14 @@ class ModelConfig:
     backbone: str = "resnet18"  # torchvision resnet name
     backbone_last_layer: int = 3  # use layer1..layerN (3 -> up to layer3, stride 16)
     fpn_channels: int = 64
-    image_size: int = 128  # images are resized so that the longer side is this many pixels
+    # Input scale. > 0: every image is resized so that its longer side is this many pixels (the
+    # first models, trained on 128 px renders). 0: native scale: the model takes images as they
+    # come, and the caller (detector.inference) picks a working scale at which the objects are
+    # about ``fruit_px`` across and tiles large images (``tile_size`` with ``tile_overlap``).
+    image_size: int = 128
+    fruit_px: float = 40.0  # object diameter (px, at the model input) the native-scale model is trained for
+    tile_size: int = 512  # native scale: images larger than this (either side, after scaling) are tiled
+    tile_overlap: int = 160  # px of overlap between tiles: more than the largest object the scale choice allows
     # RPN (trained on visible boxes)
     anchor_sizes: tuple = ((8,), (16,), (32,), (64,))
     anchor_aspect_ratios: tuple = (0.5, 1.0, 2.0)
@@ -127,11 +134,19 @@ class TrainConfig:
     max_rotation_deg: float = 180.0
     max_shift_frac: float = 0.1
     cache_images: bool = True  # decode each image once and keep it in memory (uint8)
+    # native-scale training on crops (model.image_size == 0; detector.mixed_data)
+    crop_size: int = 0  # > 0: train on crops of at most this size (px, square) at the sampled scale
+    scale_jitter: tuple = (0.55, 1.8)  # scale factor on top of the one that brings a set's median object to fruit_px
+    mix_weights: tuple = ()  # one weight per training set (--train-set given several times); () = equal
+    samples_per_epoch: int = 0  # > 0: the virtual epoch length of the mixture (else the sum of the set sizes)
+    photometric: bool = False  # camera-level appearance jitter: white balance, exposure, noise, blur, JPEG
+    init_weights: str = ""  # start from these weights (.safetensors of the same architecture), not random
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["model"] = self.model.to_dict()
-        d["lr_steps"] = list(self.lr_steps)
+        for k in ("lr_steps", "scale_jitter", "mix_weights"):
+            d[k] = list(getattr(self, k))
         return d
 
     @classmethod
@@ -139,6 +154,7 @@ class TrainConfig:
         _reject_unknown_fields(cls, d, "training")
         kw = dict(d)
         kw["model"] = ModelConfig.from_dict(kw.get("model", {}))
-        if "lr_steps" in kw:
-            kw["lr_steps"] = tuple(kw["lr_steps"])
+        for k in ("lr_steps", "scale_jitter", "mix_weights"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
         return cls(**kw)

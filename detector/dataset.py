@@ -1,7 +1,7 @@
 """Reader of the 2D training / test sets: COCO JSON plus one ``ellipse`` per annotation.
 
 Format (DESIGN.md): ``images`` (``id``, ``file_name`` relative to the folder of
-the annotations file, ``width``, ``height``), ``annotations`` (``image_id``,
+the annotations file, or to its ``images/`` subfolder as in ``../shared/data/real``, ``width``, ``height``), ``annotations`` (``image_id``,
 ``bbox`` = the *visible* part ``[x, y, w, h]``, ``ellipse`` = the whole object
 ``[cx, cy, a, b, theta]``, optional ``visibility`` r_o and ``segmentation``
 = the visible mask as COCO RLE, compressed or not, or polygons), ``categories``.
@@ -37,6 +37,10 @@ from quadric_slam.errors import GeometryError, InputError
 from .augment import AugmentParams, Sample, augment_sample
 
 
+#: ellipses with (a - b) <= CIRCLE_RTOL * a are circles: their angle is undefined (ACFR apples)
+CIRCLE_RTOL = 1e-6
+
+
 @dataclass
 class ImageRecord:
     """One image of a set and its objects (pixels, radians)."""
@@ -51,6 +55,18 @@ class ImageRecord:
     visibility: np.ndarray  # (N,) visible fraction r_o (NaN where not given)
     segmentations: list = field(default_factory=list)  # per object: COCO segmentation or None
     annotation_ids: list = field(default_factory=list)
+
+    @property
+    def ellipse_known(self) -> np.ndarray:
+        """(N,) bool: the object has a whole-object ellipse (False for box-only annotations)."""
+        return np.isfinite(self.ellipses).all(axis=1)
+
+    @property
+    def angle_known(self) -> np.ndarray:
+        """(N,) bool: the ellipse has a defined orientation (False for circles, a == b, and box-only)."""
+        e = self.ellipses
+        with np.errstate(invalid="ignore"):
+            return self.ellipse_known & (e[:, 2] - e[:, 3] > CIRCLE_RTOL * e[:, 2])
 
     @property
     def has_masks(self) -> bool:
@@ -104,10 +120,13 @@ def _check_segmentation(seg, file: str, entry: str, width: int, height: int):
     return seg
 
 
-def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True) -> list[ImageRecord]:
+def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True,
+                      require_ellipse: bool = True) -> list[ImageRecord]:
     """Read and validate a COCO+ellipse annotations file; records in the file's image order.
 
-    ``check_images`` also checks that every image file exists. Raises :class:`InputError`.
+    ``check_images`` also checks that every image file exists. With ``require_ellipse=False``
+    an annotation may lack ``ellipse`` (a box-only set such as Pear640): its ellipse row is NaN
+    (:attr:`ImageRecord.ellipse_known` is False there). Raises :class:`InputError`.
     """
     path = Path(annotations_path)
     file = str(path)
@@ -143,6 +162,8 @@ def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True) -
             if isinstance(im[key], bool) or not isinstance(im[key], int) or im[key] <= 0:
                 raise InputError(file, entry, key, f"expected a positive integer, got {im[key]!r}")
         ipath = root / name
+        if not ipath.is_file() and (root / "images" / name).is_file():
+            ipath = root / "images" / name  # the real-photo sets name files relative to images/
         if check_images and not ipath.is_file():
             raise InputError(file, entry, "file_name", f"image file not found: {ipath}")
         by_id[im["id"]] = len(records)
@@ -153,7 +174,7 @@ def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True) -
         entry = f"annotations[{j}]"
         if not isinstance(ann, dict):
             raise InputError(file, entry, None, "expected an object")
-        for key in ("image_id", "bbox", "ellipse"):
+        for key in ("image_id", "bbox", "ellipse") if require_ellipse else ("image_id", "bbox"):
             if key not in ann:
                 raise InputError(file, entry, key, "missing")
         if ann["image_id"] not in by_id:
@@ -162,11 +183,14 @@ def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True) -
         x, y, w, h = _numbers(ann["bbox"], 4, file, entry, "bbox")
         if w <= 0 or h <= 0:
             raise InputError(file, entry, "bbox", f"width and height must be positive, got {ann['bbox']!r}")
-        ell = _numbers(ann["ellipse"], 5, file, entry, "ellipse")
-        try:
-            ell = normalize_ellipses(np.array(ell))
-        except GeometryError as exc:
-            raise InputError(file, entry, "ellipse", str(exc)) from None
+        if "ellipse" in ann:
+            ell = _numbers(ann["ellipse"], 5, file, entry, "ellipse")
+            try:
+                ell = normalize_ellipses(np.array(ell))
+            except GeometryError as exc:
+                raise InputError(file, entry, "ellipse", str(exc)) from None
+        else:
+            ell = np.full(5, np.nan)
         vis = _number(ann["visibility"], file, entry, "visibility") if "visibility" in ann else math.nan
         if not math.isnan(vis) and not 0.0 <= vis <= 1.0:
             raise InputError(file, entry, "visibility", f"expected a fraction in [0, 1], got {vis}")

@@ -1,12 +1,23 @@
-"""Inference API: run trained Ellipse R-CNN weights on RGB images.
+"""Inference API: run trained Ellipse R-CNN weights on RGB images of any size.
 
 >>> det = EllipseDetector.load()              # the shipped weights (DEFAULT_WEIGHTS)
 >>> out = det.predict([image_rgb_uint8])      # one dict per image
 
-Images of any size are resized so their longer side is the model's
-``image_size`` (``cv2.resize``, aspect kept); the predictions are mapped back to
-the input image exactly with the inverse of the resize map
-(:func:`detector.augment.resize_affine`; the ellipse through its dual conic),
+Two kinds of model:
+
+* **native scale** (``ModelConfig.image_size == 0``, the shipped default): each image is taken at
+  a *working scale* at which its objects are about ``fruit_px`` across. The scale is chosen
+  automatically by probe passes (:mod:`detector.scale_choice`), or set by the caller
+  (``scale``, or ``fruit_px``: the objects' typical diameter in the input image's pixels). At the
+  working scale an image larger than ``tile_size`` is cut into overlapping tiles
+  (:mod:`detector.tiling`), run a batch of tiles at a time (bounded memory; upscaled tiles are
+  warped straight from the input, never the whole upscaled image), and the tiles' detections are
+  merged into one per object.
+* **fixed size** (``image_size > 0``, the first 128 px models): the image is resized so its
+  longer side is ``image_size``.
+
+Every prediction is mapped back to the input image exactly, with the inverse of the
+resize/tile map (:func:`detector.augment.resize_affine`; the ellipse through its dual conic),
 so every output is in the caller's pixels (OpenCV convention).
 """
 from __future__ import annotations
@@ -17,11 +28,16 @@ import cv2
 import numpy as np
 import torch
 
-from .augment import invert_affine, output_size, resize_affine, transform_ellipses
+from .augment import compose_affine, invert_affine, output_size, resize_affine, shift_affine, transform_ellipses
 from .dataset import image_to_tensor
+from .scale_choice import Probe, choose_working_scale, probe_scales
+from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "fruit.safetensors"
+#: at most this many tiles per probe pass (those nearest the image centre)
+MAX_PROBE_TILES = 4
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "fruit_128px.safetensors"
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -74,24 +90,51 @@ class EllipseDetector:
         model, config, meta = build_model_from_weights(path, dev)
         return cls(model, config, dev, meta, path)
 
+    @property
+    def native_scale(self) -> bool:
+        return int(self.config.image_size) <= 0
+
     @torch.no_grad()
-    def predict(self, images: list[np.ndarray], batch_size: int = 8, score_thresh: float | None = None) -> list[dict]:
+    def predict(self, images: list[np.ndarray], batch_size: int = 8, score_thresh: float | None = None,
+                scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
         """Detect objects in each ``(H, W, 3)`` uint8 RGB image.
 
         Returns per image a dict: ``ellipses`` (N, 5) whole objects, ``scores`` (N,),
         ``visible_boxes`` (N, 4) ``[x0, y0, x1, y1]``, ``sigmas`` (N, 5) 1-sigma of the
-        ellipse parameters or None (model without the uncertainty head); pixels of
-        the input image, highest score first. ``score_thresh`` filters on top of the
-        model's own ``score_thresh``.
+        ellipse parameters or None (model without the uncertainty head), all in pixels of
+        the input image, highest score first, and ``scale``, the working scale used.
+        ``score_thresh`` filters on top of the model's own ``score_thresh``.
+
+        Native-scale models only: ``scale`` fixes the working scale (input px -> model px);
+        ``fruit_px`` gives the objects' typical diameter in input pixels instead (scale =
+        ``config.fruit_px / fruit_px``); neither: chosen automatically per image.
         """
         if isinstance(images, np.ndarray) and images.ndim == 3:
             images = [images]
         images = [_check_image(im, k) for k, im in enumerate(images)]
-        out: list[dict] = []
+        batch_size = max(1, int(batch_size))
+        if not self.native_scale:
+            raw = self._predict_resized(images, batch_size)
+        else:
+            if fruit_px is not None:
+                scale = float(self.config.fruit_px) / float(fruit_px)
+            raw = self._predict_native(images, batch_size, scale)
+        out = []
+        for d, s in raw:
+            keep = np.ones(len(d["scores"]), bool) if score_thresh is None else d["scores"] >= score_thresh
+            order = np.argsort(-d["scores"][keep], kind="stable")
+            res = {k: (None if v is None else v[keep][order]) for k, v in d.items()}
+            res["scale"] = s
+            out.append(res)
+        return out
+
+    # ------------------------------------------------------------------ fixed-size models
+    def _predict_resized(self, images: list[np.ndarray], batch_size: int) -> list[tuple[dict, float]]:
+        out = []
         size = self.config.image_size
-        for start in range(0, len(images), max(1, int(batch_size))):
+        for start in range(0, len(images), batch_size):
             chunk = images[start:start + batch_size]
-            tensors, backs = [], []
+            tensors, backs, scales = [], [], []
             for im in chunk:
                 h, w = im.shape[:2]
                 dw, dh = output_size(w, h, size)
@@ -100,9 +143,96 @@ class EllipseDetector:
                     im = cv2.resize(im, (dw, dh), interpolation=interp)
                 tensors.append(image_to_tensor(im).to(self.device))
                 backs.append(invert_affine(resize_affine(w, h, dw, dh)))
-            preds = self.model(tensors)
-            for pred, back in zip(preds, backs):
-                d = _map_back(pred, back, score_thresh)
-                order = np.argsort(-d["scores"], kind="stable")
-                out.append({k: (None if v is None else v[order]) for k, v in d.items()})
+                scales.append(dw / w)
+            for pred, back, s in zip(self.model(tensors), backs, scales):
+                out.append((_map_back(pred, back, None), s))
         return out
+
+    # ------------------------------------------------------------------ native-scale models
+    def _tile_jobs(self, k: int, image: np.ndarray, scale: float, max_tiles: int | None = None) -> tuple[list, bool]:
+        """The tiles of image ``k`` at ``scale``: ``([(k, crop, a_back, tile, (sw, sh))], covers whole image)``."""
+        h, w = image.shape[:2]
+        sw, sh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
+        tiles = tile_grid(sw, sh, int(self.config.tile_size), int(self.config.tile_overlap))
+        whole = True
+        if max_tiles is not None and len(tiles) > max_tiles:
+            centre = np.array([sw / 2.0, sh / 2.0])
+            dist = [np.linalg.norm(np.array([(t[0] + t[2]) / 2.0, (t[1] + t[3]) / 2.0]) - centre) for t in tiles]
+            tiles = [tiles[i] for i in np.argsort(dist, kind="stable")[:max_tiles]]
+            whole = False
+        resize = resize_affine(w, h, sw, sh)
+        scaled = None
+        if scale <= 1.0 and (sw, sh) != (w, h):  # downscale once with area averaging (no aliasing)
+            scaled = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
+        elif (sw, sh) == (w, h):
+            scaled = image
+        jobs = []
+        for t in tiles:
+            x0, y0, x1, y1 = t
+            a = compose_affine(resize, shift_affine(-x0, -y0))
+            if scaled is not None:
+                crop = scaled[y0:y1, x0:x1]
+            else:  # upscaled: warp just this tile from the input
+                crop = cv2.warpAffine(image, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_REPLICATE)
+            jobs.append((k, crop, invert_affine(a), t, (sw, sh)))
+        return jobs, whole
+
+    def _run_jobs(self, jobs: list, batch_size: int) -> list[dict]:
+        """Run the model on every job's crop (batches of similar sizes); detections in input pixels."""
+        order = sorted(range(len(jobs)), key=lambda j: jobs[j][1].shape[:2])
+        results: list[dict | None] = [None] * len(jobs)
+        for start in range(0, len(order), batch_size):
+            idx = order[start:start + batch_size]
+            tensors = [image_to_tensor(jobs[j][1]).to(self.device) for j in idx]
+            for j, pred in zip(idx, self.model(tensors)):
+                _, _, back, tile, (sw, sh) = jobs[j]
+                d = _map_back(pred, back, None)
+                x0, y0 = tile[0], tile[1]
+                boxes_scaled = pred["boxes"].detach().float().cpu().numpy().astype(float) + [x0, y0, x0, y0]
+                d["cut"] = cut_by_inner_edge(boxes_scaled, tile, sw, sh)
+                results[j] = d
+        return results
+
+    def _merge(self, jobs: list, results: list[dict], k: int) -> dict:
+        mine = [r for job, r in zip(jobs, results) if job[0] == k]
+        return merge_detections(mine, [r["cut"] for r in mine])
+
+    def _predict_native(self, images: list[np.ndarray], batch_size: int, scale: float | None) -> list[tuple[dict, float]]:
+        fruit_px = float(self.config.fruit_px)
+        scales: list[float] = [float(scale)] * len(images) if scale is not None else [1.0] * len(images)
+        final: list[dict | None] = [None] * len(images)
+        if scale is None:
+            probes: list[list[Probe]] = [[] for _ in images]
+            pending = list(range(len(images)))
+            merged: dict[tuple[int, float], dict] = {}
+            for upscale in (False, True):
+                jobs, meta = [], []
+                for k in pending:
+                    h, w = images[k].shape[:2]
+                    for s in probe_scales(w, h, upscale):
+                        j, whole = self._tile_jobs(k, images[k], s, MAX_PROBE_TILES)
+                        meta.append((k, s, whole, len(jobs), len(jobs) + len(j)))
+                        jobs += j
+                results = self._run_jobs(jobs, batch_size)
+                for k, s, whole, a, b in meta:
+                    d = merge_detections(results[a:b], [r["cut"] for r in results[a:b]])
+                    e = d["ellipses"]
+                    diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
+                    probes[k].append(Probe(s, whole, diam, d["scores"]))
+                    merged[(k, s)] = d
+                for k in pending:
+                    scales[k], reuse = choose_working_scale(probes[k], fruit_px)
+                    final[k] = None if reuse is None else merged[(k, reuse.scale)]
+                # second round (3x) only for images where nothing was found
+                pending = [k for k in pending if all(p.support(fruit_px) <= 0 for p in probes[k])]
+                if not pending:
+                    break
+        todo = [k for k in range(len(images)) if final[k] is None]
+        jobs = []
+        for k in todo:
+            jobs += self._tile_jobs(k, images[k], scales[k])[0]
+        results = self._run_jobs(jobs, batch_size) if jobs else []
+        for k in todo:
+            final[k] = self._merge(jobs, results, k)
+        return [(d, s) for d, s in zip(final, scales)]

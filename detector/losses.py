@@ -24,19 +24,29 @@ def ellipse_offset_residuals(pred: Tensor, target: Tensor, rectify: bool = True)
     return torch.cat([pred[:, :-1] - target[:, :-1], angle_residual(pred[:, -1:], target[:, -1:])], dim=1)
 
 
-def ellipse_regression_loss(pred: Tensor, target: Tensor, num_sampled: int, rectify: bool = True) -> Tensor:
-    """L_e (Eq. 9): smooth L1 on the offset residuals of the positives, ``/ num_sampled``."""
+def ellipse_regression_loss(pred: Tensor, target: Tensor, num_sampled: int, rectify: bool = True,
+                            term_mask: Tensor | None = None) -> Tensor:
+    """L_e (Eq. 9): smooth L1 on the offset residuals of the positives, ``/ num_sampled``.
+
+    ``term_mask`` (P, K) bool keeps only the terms whose target is defined (the angle of a circle
+    is not); masked terms contribute exactly zero, gradient included.
+    """
     r = ellipse_offset_residuals(pred, target, rectify)
-    return F.smooth_l1_loss(r, torch.zeros_like(r), beta=SMOOTH_L1_BETA, reduction="sum") / max(num_sampled, 1)
+    per_term = F.smooth_l1_loss(r, torch.zeros_like(r), beta=SMOOTH_L1_BETA, reduction="none")
+    if term_mask is not None:
+        per_term = torch.where(term_mask, per_term, torch.zeros_like(per_term))
+    return per_term.sum() / max(num_sampled, 1)
 
 
-def laplace_nll_loss(residuals: Tensor, scales: Tensor, num_sampled: int) -> Tensor:
+def laplace_nll_loss(residuals: Tensor, scales: Tensor, num_sampled: int, term_mask: Tensor | None = None) -> Tensor:
     """Laplace negative log-likelihood ``|d| / b + log b`` per offset (beyond the paper).
 
     The residuals are detached: this loss trains only the scales ``b``; the offsets keep the
-    paper's smooth-L1 objective.
+    paper's smooth-L1 objective. ``term_mask`` as in :func:`ellipse_regression_loss`.
     """
     nll = residuals.detach().abs() / scales + torch.log(scales)
+    if term_mask is not None:
+        nll = torch.where(term_mask, nll, torch.zeros_like(nll))
     return nll.sum() / max(num_sampled, 1)
 
 

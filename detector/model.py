@@ -39,6 +39,21 @@ IMAGE_STD = [0.229, 0.224, 0.225]
 MIN_BOX_SIDE = 1.0  # px; refined boxes are kept at least this wide and high
 
 
+class InputTransform(GeneralizedRCNNTransform):
+    """torchvision's normalise / batch transform; resizes so the longer side is ``image_size``, or,
+    with ``image_size == 0`` (native scale), leaves every image at the size it is given."""
+
+    def __init__(self, image_size: int):
+        self.native = int(image_size) <= 0
+        size = max(1, int(image_size))
+        super().__init__(size, size, IMAGE_MEAN, IMAGE_STD)
+
+    def resize(self, image: Tensor, target: dict[str, Tensor] | None = None):
+        if self.native:
+            return image, target
+        return super().resize(image, target)
+
+
 def build_backbone(config: ModelConfig) -> tuple[BackboneWithFPN, list[str]]:
     """ResNet (``weights=None``, trainable BatchNorm) up to ``layer{backbone_last_layer}`` + FPN
     with ``fpn_channels`` and a max-pool level. Returns the backbone and the RoI feature names."""
@@ -116,23 +131,23 @@ class EllipseRoIHeads(RoIHeads):
             loss_cls, loss_box = fastrcnn_loss(out["class_logits"], box_regression, labels, regression_targets)
             labels_all = torch.cat(labels)
             pos = torch.where(labels_all > 0)[0]
-            gt_ell = []
-            for t, idx in zip(targets, matched_idxs):
-                e = t["ellipses"].to(all_regions.dtype)
-                if e.numel() == 0:
-                    e = e.new_tensor([[0.0, 0.0, 1.0, 1.0, 0.0]])
-                gt_ell.append(e[idx])
-            gt_pos = torch.cat(gt_ell)[pos]
+            gt_ell, ell_known, angle_known = matched_ellipse_targets(targets, matched_idxs, all_regions.dtype)
+            # box-only objects (no ellipse annotation) train the RPN, box head and classifier only;
+            # circles (a == b) have no angle: their delta_Theta term is left out of L_e and L_sigma
+            pos = pos[ell_known[pos]]
+            gt_pos = gt_ell[pos]
             target_offsets = encode_ellipses(gt_pos, squares[pos], use_scale=self.config.visibility_scale)
             if not self.config.visibility_scale:
                 target_offsets = torch.cat([target_offsets[:, :4], torch.zeros_like(target_offsets[:, :1]),
                                             target_offsets[:, 4:]], dim=1)
             pred_offsets = out["offsets"][pos]
+            term_mask = torch.ones_like(target_offsets, dtype=torch.bool)
+            term_mask[:, -1] = angle_known[pos]
             n = labels_all.numel()
             rectify = self.config.angle_rectification
             losses = {"loss_classifier": loss_cls, "loss_box_reg": loss_box,
                       "loss_ellipse": self.config.ellipse_loss_weight * ellipse_regression_loss(
-                          pred_offsets, target_offsets, n, rectify)}
+                          pred_offsets, target_offsets, n, rectify, term_mask)}
             if "mask_logits" in out:
                 size = self.config.ellipse_roi_sizes[0]
                 grid = squares_xyxy if self.config.feature_region == "extended_square" else all_regions
@@ -140,7 +155,7 @@ class EllipseRoIHeads(RoIHeads):
                 losses["loss_occlusion"] = self.config.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
             if "laplace_scales" in out:
                 resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
-                losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n)
+                losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n, term_mask)
             return [], losses
         return self.postprocess(out, refined, regions, squares), {}
 
@@ -168,6 +183,28 @@ class EllipseRoIHeads(RoIHeads):
         return results
 
 
+def matched_ellipse_targets(targets: list[dict[str, Tensor]], matched_idxs: list[Tensor],
+                            dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """Per sampled RoI (all images concatenated): the matched object's whole ellipse (N, 5), whether
+    it has one (``ellipse_known``, False for box-only annotations) and whether its angle is defined
+    (``angle_known``, False for circles). Targets without the optional ``ellipse_known`` /
+    ``angle_known`` (N,) bool entries count as known. Unknown ellipses are replaced by a harmless
+    unit circle, so no NaN reaches a loss even where it is masked out."""
+    ell, known, angle = [], [], []
+    for t, idx in zip(targets, matched_idxs):
+        e = t["ellipses"].to(dtype)
+        k = t.get("ellipse_known", torch.ones(len(e), dtype=torch.bool, device=e.device))
+        a = t.get("angle_known", torch.ones(len(e), dtype=torch.bool, device=e.device))
+        if e.numel() == 0:  # no objects: every RoI is background, its values are never used
+            e, k, a = e.new_tensor([[0.0, 0.0, 1.0, 1.0, 0.0]]), k.new_zeros(1), a.new_zeros(1)
+        ok = k & torch.isfinite(e).all(dim=1)
+        e = torch.where(ok[:, None], e, e.new_tensor([0.0, 0.0, 1.0, 1.0, 0.0]))
+        ell.append(e[idx])
+        known.append(ok[idx])
+        angle.append((a & ok)[idx])
+    return torch.cat(ell), torch.cat(known), torch.cat(angle)
+
+
 def _check_targets(targets: list[dict[str, Tensor]], n_images: int) -> None:
     if len(targets) != n_images:
         raise ValueError(f"got {len(targets)} targets for {n_images} images")
@@ -185,6 +222,9 @@ def _check_targets(targets: list[dict[str, Tensor]], n_images: int) -> None:
             raise ValueError(f"target {i}: degenerate box (x1 <= x0 or y1 <= y0)")
         if t["ellipses"].numel() and bool((t["ellipses"][:, 2:4] <= 0).any()):
             raise ValueError(f"target {i}: ellipse axes must be positive")
+        for key in ("ellipse_known", "angle_known"):
+            if key in t and (t[key].dtype != torch.bool or t[key].shape != t["boxes"].shape[:1]):
+                raise ValueError(f"target {i}: {key!r} must be a (N,) bool tensor")
 
 
 def _scale_ellipses(e: Tensor, rx: float, ry: float) -> Tensor:
@@ -216,7 +256,7 @@ class EllipseRCNN(nn.Module):
         if big != 2 * small:
             raise ValueError(f"ellipse_roi_sizes must be (2n, n) for the U-Net, got {config.ellipse_roi_sizes}")
         self.config = config
-        self.transform = GeneralizedRCNNTransform(config.image_size, config.image_size, IMAGE_MEAN, IMAGE_STD)
+        self.transform = InputTransform(config.image_size)
         self.backbone, names = build_backbone(config)
         self.rpn = build_rpn(config, config.fpn_channels, len(names) + 1)
         self.roi_heads = EllipseRoIHeads(config, config.fpn_channels, names)

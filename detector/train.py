@@ -215,6 +215,52 @@ def validate(model: torch.nn.Module, dataset: EllipseDetectionDataset, config, d
     return metrics
 
 
+# ----------------------------------------------------------------------------- data and initialisation
+
+
+def build_train_data(cfg: TrainConfig, train_sets: list[Path]):
+    """The training data: one set resized to ``image_size`` (the first models), or, with
+    ``crop_size > 0``, native-scale crops from the weighted mixture of every set
+    (:class:`detector.mixed_data.MixedCropDataset`; box-only annotations allowed)."""
+    from .dataset import read_ellipse_coco
+    from .mixed_data import CropParams, MixedCropDataset
+    from .photometric import PhotometricParams
+
+    if cfg.crop_size <= 0:
+        if len(train_sets) != 1:
+            raise InputError(str(train_sets[1]), None, None,
+                             "several training sets need a native-scale config (crop_size > 0, model.image_size 0)")
+        return EllipseDetectionDataset(train_sets[0], cfg.model.image_size, augment_params(cfg), cfg.seed,
+                                       cfg.cache_images)
+    if cfg.model.image_size != 0:
+        raise InputError("(training config)", None, "crop_size",
+                         "native-scale crops need model.image_size 0 (the model must not resize its input)")
+    if cfg.mix_weights and len(cfg.mix_weights) != len(train_sets):
+        raise InputError("(training config)", None, "mix_weights",
+                         f"{len(cfg.mix_weights)} weights for {len(train_sets)} training sets")
+    sets = [EllipseDetectionDataset(p, 0, None, cfg.seed, cfg.cache_images,
+                                    records=read_ellipse_coco(p, require_ellipse=False)) for p in train_sets]
+    params = CropParams(crop_size=cfg.crop_size, fruit_px=cfg.model.fruit_px,
+                        scale_jitter=tuple(cfg.scale_jitter), flip_prob=cfg.flip_prob if cfg.augment else 0.0,
+                        rotation_prob=cfg.rotation_prob if cfg.augment else 0.0,
+                        max_rotation_deg=cfg.max_rotation_deg,
+                        photometric=PhotometricParams() if cfg.photometric else None)
+    return MixedCropDataset(sets, list(cfg.mix_weights) or None, params, cfg.seed, cfg.samples_per_epoch)
+
+
+def init_from_weights(model: torch.nn.Module, path: str | Path, config) -> None:
+    """Load the tensors of a weights file of the same architecture into ``model`` (fine-tuning).
+
+    Only the architecture must match; input-scale and inference fields may differ."""
+    from .weights_io import load_state_into, load_weights
+
+    weights = load_weights(path)
+    if weights.config.architecture != config.architecture:
+        raise InputError(str(path), None, "architecture",
+                         f"init_weights is a {weights.config.architecture!r} model, the config trains {config.architecture!r}")
+    load_state_into(model, weights)
+
+
 # ----------------------------------------------------------------------------- the loop
 
 
@@ -335,10 +381,10 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
         raise InputError(str(ckpt_path), None, None, "the run folder already holds a checkpoint: pass --resume or use a new --out")
 
     seed_everything(cfg.seed + dist_info.rank)
-    params = augment_params(cfg)
-    train_data = EllipseDetectionDataset(train_set, cfg.model.image_size, params, cfg.seed, cfg.cache_images)
+    train_sets = [Path(p) for p in (train_set if isinstance(train_set, (list, tuple)) else [train_set])]
+    train_data = build_train_data(cfg, train_sets)
     if len(train_data) == 0:
-        raise InputError(str(train_set), None, "images", "the training set has no images")
+        raise InputError(str(train_sets[0]), None, "images", "the training set has no images")
     val_data = EllipseDetectionDataset(val_set, cfg.model.image_size, None, cfg.seed, cfg.cache_images) if val_set else None
     plan = BatchPlan(len(train_data), cfg.batch_size, dist_info.world_size, dist_info.rank, cfg.seed)
     ipe = plan.iters_per_epoch
@@ -348,7 +394,10 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
         total = int(cfg.max_iters) if cfg.max_iters > 0 else int(cfg.epochs) * ipe
     val_every = cfg.val_every_iters if cfg.val_every_iters > 0 else max(1, cfg.val_every_epochs) * ipe
 
-    model = build_detector(cfg.model).to(dev)
+    model = build_detector(cfg.model)
+    if cfg.init_weights and ckpt is None:
+        init_from_weights(model, cfg.init_weights, cfg.model)
+    model = model.to(dev)
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
@@ -472,7 +521,7 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
     summary = {"iterations": it, "total_iters": total, "finished": finished, "interrupted": interrupted,
                "skipped_nonfinite": skipped, "out_dir": str(out_dir), "val": last_val}
     if finished and dist_info.is_main:
-        meta = {"train_set": str(train_set), "val_set": str(val_set) if val_set else None, "iterations": it,
+        meta = {"train_set": ", ".join(map(str, train_sets)), "val_set": str(val_set) if val_set else None, "iterations": it,
                 "train_config": cfg.to_dict(), "val_metrics": last_val, "torch": torch.__version__,
                 "created_unix": time.time()}
         weights, cfg_json = save_weights(out_dir / "model.safetensors", model, cfg.model, meta)
@@ -514,7 +563,9 @@ def read_train_config(path: str | Path) -> TrainConfig:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--data", help="folder with train/annotations.json and test/annotations.json")
-    ap.add_argument("--train-set", help="training annotations.json (instead of --data)")
+    ap.add_argument("--train-set", action="append",
+                    help="training annotations.json (instead of --data); repeat for a native-scale mixture "
+                         "(weights: the config's mix_weights)")
     ap.add_argument("--val-set", help="validation annotations.json (instead of --data's test/)")
     ap.add_argument("--config", required=True, help="training config JSON (TrainConfig fields)")
     ap.add_argument("--out", required=True, help="run folder: log.jsonl, checkpoint.pt, model.safetensors + model.json")
@@ -530,12 +581,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     cfg = read_train_config(args.config)
     if args.data:
         data = Path(args.data)
-        train_set = Path(args.train_set) if args.train_set else data / "train" / "annotations.json"
+        train_set = [Path(p) for p in args.train_set] if args.train_set else data / "train" / "annotations.json"
         val_set = Path(args.val_set) if args.val_set else data / "test" / "annotations.json"
         if not val_set.exists() and not args.val_set:
             val_set = None
     elif args.train_set:
-        train_set, val_set = Path(args.train_set), (Path(args.val_set) if args.val_set else None)
+        train_set, val_set = [Path(p) for p in args.train_set], (Path(args.val_set) if args.val_set else None)
     else:
         raise InputError("(command line)", None, "--data", "give --data DIR or --train-set FILE")
     summary = train(cfg, train_set, args.out, val_set, resume=args.resume, max_iters=args.max_iters,

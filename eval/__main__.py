@@ -16,6 +16,8 @@ COMMANDS = {
     "regression-study": ("eval.regression_study", "the regression-strategy study of Fig. 7 ((a)-(e), unoccluded and occluded)"),
     "tables": ("eval.tables", "train, evaluate and tabulate every row of the paper's 2D tables (make tables)"),
     "fddb-cv": ("eval.fddb", "FDDB 10-fold cross-validation (train on nine folds, test on the tenth; Table FDDB)"),
+    "real-photos": ("eval.real_photos", "run a detector on a split of real photos (ACFR apples, Pear640) and score it"),
+    "rof-table": ("eval.rof_table", "Table ROF (tab:real): real-photos metrics beside the paper's rows"),
 }
 
 

@@ -1,5 +1,5 @@
-"""The rows of the paper's 2D tables (SOE ``tab:ellipse``, SOF ``tab:ue``, box MR ``tab:bboxIoU``)
-as detector configurations, the paper's numbers for each, and the training profiles.
+"""The rows of the paper's 2D tables (SOE ``tab:ellipse``, SOF ``tab:ue``, ROF ``tab:real``, box MR
+``tab:bboxIoU``) as detector configurations, the paper's numbers for each, and the training profiles.
 
 Every row is one model of this project: Mask R-CNN+ / Mask R-CNN* are the baselines of
 :mod:`detector.baselines`; the others are switches of the one Ellipse R-CNN
@@ -93,6 +93,18 @@ PAPER_SOE = {
 }
 SOE_COLUMNS = ("AP_star", "AP@0.75", "AP@0.85", "MR_star", "MR@0.75", "MR@0.85", "AP_theta_star", "APtheta@10",
                "MR_theta_star", "MRtheta@4")
+#: Table ROF (tab:real), real occluded fruit, percent, the same columns as SOF (AP/MR over ellipse
+#: IoU 0.70:0.90, AP^Theta over 45:5 deg at IoU 0.7). The paper has no Mask R-CNN* row here.
+PAPER_ROF = {
+    "mask_rcnn_plus": (33.4, 59.8, 34.2, 69.6, 44.1, 69.2, 20.0, 34.8, 20.6),
+    "ellipse_rcnn_minus": (36.1, 64.1, 37.1, 67.0, 39.9, 66.4, 24.5, 40.5, 25.9),
+    "ellipse_rcnn_minus_r": (40.5, 68.6, 42.0, 63.5, 34.7, 61.6, 31.0, 49.7, 33.2),
+    "deepparts_plus": (43.2, 74.5, 44.4, 61.4, 29.2, 59.2, 34.8, 53.6, 37.6),
+    "senet_plus": (43.9, 74.0, 46.5, 60.9, 28.5, 59.7, 36.9, 55.1, 39.7),
+    "ellipse_rcnn_star": (44.6, 76.4, 49.2, 59.1, 26.3, 56.2, 38.6, 57.8, 42.8),
+    "ellipse_rcnn": (45.8, 78.2, 48.9, 58.1, 24.6, 56.9, 40.7, 60.0, 44.2),
+}
+ROF_COLUMNS = SOF_COLUMNS
 #: Table bboxIoU (MR over box IoU 0.70:0.90): rows -> {dataset: (MR_star, MR70, MR80)}.
 PAPER_BOX_MR = {
     "Mask R-CNN-bbox": {"soe": (57.9, 24.2, 58.6), "sof": (68.8, 29.7, 74.3)},

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from quadric_slam.camera import Camera
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, positive_float
 from quadric_slam.scene_io import (
     Detection,
     atomic_write_json,
@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", required=True, help="poses.json (native) or a nerfstudio transforms.json")
     p.add_argument("--detections", help="detections.json to use instead of running the detector")
     p.add_argument("--weights", help="Ellipse R-CNN weights (.safetensors) instead of the shipped ones")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--scale", type=positive_float, default=None,
+                      help="detector working scale (model px per image px); default: chosen per image from probe passes")
+    size.add_argument("--fruit-px", type=positive_float, default=None,
+                      help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
     p.add_argument("--gt", help="gt.json: ground truth, to write report.json and report.md")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
@@ -134,19 +139,22 @@ def prediction_to_detections(pred: dict) -> list[Detection]:
             for k in range(len(pred["ellipses"]))]
 
 
-def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False) -> dict[str, list[Detection]]:
-    """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image."""
+def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,
+                  fruit_px: float | None = None) -> dict[str, list[Detection]]:
+    """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image; ``scale`` /
+    ``fruit_px`` set the working scale (native-scale models; default: automatic per image)."""
     from tqdm import tqdm
 
-    return {name: prediction_to_detections(detector.predict([images[name]])[0])
+    return {name: prediction_to_detections(detector.predict([images[name]], scale=scale, fruit_px=fruit_px)[0])
             for name in tqdm(list(images), desc="detecting", unit="image", file=sys.stderr, disable=not progress)}
 
 
-def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool) -> dict[str, list[Detection]]:
+def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool, scale: float | None = None,
+                 fruit_px: float | None = None) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
-    return detect_images(EllipseDetector.load(weights), images, progress)
+    return detect_images(EllipseDetector.load(weights), images, progress, scale, fruit_px)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -252,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
         check_detections_match_poses(detections, cameras, str(args.detections))
         check_object_ids(detections, str(args.detections))
     else:
-        detections = run_detector(args.weights, images, progress)
+        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px)
     detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
 
     # 2. compute

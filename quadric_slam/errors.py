@@ -21,3 +21,17 @@ class InputError(ValueError):
 
 class GeometryError(ValueError):
     """A geometric configuration with no valid answer (e.g. an ellipsoid behind the camera)."""
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (argparse turns the ``ArgumentTypeError`` into exit status 2)."""
+    import argparse
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value

@@ -1,0 +1,73 @@
+"""The automatic working scale of a native-scale model: a few cheap probe passes, then one choice.
+
+The model is trained to see objects about ``fruit_px`` across (within the training scale jitter,
+about 0.55-1.8x). A photo's objects may be 8 px or 1,000 px across, so the detector first runs
+*probe* passes at a ladder of scales (:func:`probe_scales`: native, then 1/3, 1/9, ... while the
+image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found), each on at most a
+few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
+inside the band the model was trained on votes for the objects' native size. The probe with the
+largest sum of such scores wins, and the working scale brings the median native size of its votes
+to ``fruit_px`` (:func:`choose_working_scale`). A working scale within 1.25x of the winning probe's
+is snapped to it, so a probe that covered the whole image is reused as the final pass.
+
+With no confident detection at any probe, the image is taken at native scale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PROBE_SCORE = 0.5  # a probe detection votes when its score is at least this
+BAND = (0.45, 2.2)  # ... and its diameter at the probe scale is within these multiples of fruit_px
+LADDER = 3.0  # ratio between probe scales
+MIN_PROBE_SIDE = 96  # px: no probe at a scale where the image's longer side falls below this
+SNAP = 1.25  # a working scale within this factor of the winning probe's scale is snapped to it
+MIN_SCALE, MAX_SCALE = 1.0 / 64, 4.0
+
+
+@dataclass
+class Probe:
+    """One probe pass: its scale, whether it covered the whole image, and what it found
+    (diameters in *native* px and scores of every detection)."""
+
+    scale: float
+    whole_image: bool
+    diameters: np.ndarray
+    scores: np.ndarray
+
+    def votes(self, fruit_px: float) -> np.ndarray:
+        """(N,) bool: the detections that vote (confident, and of a size the model sees well)."""
+        d = np.asarray(self.diameters, float) * self.scale
+        return (np.asarray(self.scores) >= PROBE_SCORE) & (d >= BAND[0] * fruit_px) & (d <= BAND[1] * fruit_px)
+
+    def support(self, fruit_px: float) -> float:
+        return float(np.asarray(self.scores)[self.votes(fruit_px)].sum())
+
+
+def probe_scales(width: int, height: int, upscale: bool = False) -> list[float]:
+    """The ladder of probe scales for an image: ``[1, 1/3, 1/9, ...]`` down to ``MIN_PROBE_SIDE``,
+    or ``[LADDER]`` for the second round (``upscale``), when the first found nothing."""
+    if upscale:
+        return [LADDER]
+    long_side = max(width, height)
+    scales = [1.0]
+    while long_side * scales[-1] / LADDER >= MIN_PROBE_SIDE:
+        scales.append(scales[-1] / LADDER)
+    return scales
+
+
+def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, Probe | None]:
+    """``(working scale, the probe to reuse as the final pass or None)`` from the probes.
+
+    No vote anywhere: ``(1.0, the native probe if it covered the whole image)``.
+    """
+    best = max(probes, key=lambda p: p.support(fruit_px), default=None)
+    if best is None or best.support(fruit_px) <= 0:
+        native = next((p for p in probes if p.scale == 1.0 and p.whole_image), None)
+        return 1.0, native
+    median = float(np.median(np.asarray(best.diameters, float)[best.votes(fruit_px)]))
+    scale = float(np.clip(fruit_px / median, MIN_SCALE, MAX_SCALE))
+    if max(scale, best.scale) / min(scale, best.scale) <= SNAP:
+        return best.scale, best if best.whole_image else None
+    return scale, None

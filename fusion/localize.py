@@ -16,7 +16,10 @@ refines all of them with GTSAM. Writes to ``--out`` (default ``localize_out/``):
   detections ([image, index] pairs), reprojection_rms_px, covariance``, plus an
   ``unlocalized`` list (detections that gave no object, with the reason) and,
   with ``--refine-poses``, ``camera_to_world`` per view;
-- ``report.json`` and ``report.md`` with ``--gt`` (:mod:`fusion.report`);
+- ``report.md`` (always): the fruit found, a summary paragraph and a table, and with ``--gt``
+  the errors against ground truth (:mod:`fusion.report`, also as ``report.json``);
+- ``fruit.csv`` (always): one row per fruit (:mod:`fusion.fruit_table` documents every column)
+  and ``fruit_sizes.png``, a histogram of the sizes;
 - ``ellipsoids.ply`` (one mesh, a colour per object);
 - ``recording.rrd`` (or ``--rrd FILE``): the Rerun recording; ``--spawn`` also
   opens the native viewer, ``--serve`` serves the web viewer on localhost and
@@ -71,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="detector working scale (model px per image px); default: chosen per image from probe passes")
     size.add_argument("--fruit-px", type=positive_float, default=None,
                       help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
-    p.add_argument("--gt", help="gt.json: ground truth, to write report.json and report.md")
+    p.add_argument("--gt", help="gt.json: ground truth; adds the errors to report.md and fruit.csv and writes report.json")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
     viewer = p.add_mutually_exclusive_group()
@@ -284,9 +287,17 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     save_detections(out / "detections.json", detections)
     atomic_write_json(out / "ellipsoids.json", ellipsoids_document(result, args.refine_poses))
+    from .fruit_table import fruit_csv, fruit_rows, summary_markdown, write_plot
+
+    rows = fruit_rows(result.objects, detections, report)
+    n_unloc = sum(len(u.detections) for u in result.unlocalized)
+    text = summary_markdown(rows, n_unloc)
     if report is not None:
         atomic_write_json(out / "report.json", report)
-        atomic_write_text(out / "report.md", report_markdown(report))
+        text += "\n" + report_markdown(report, title="Errors against the ground truth").replace("# ", "## ", 1)
+    atomic_write_text(out / "report.md", text)
+    atomic_write_text(out / "fruit.csv", fruit_csv(rows, report is not None))
+    write_plot(out / "fruit_sizes.png", rows)
     export_ellipsoids(out / "ellipsoids.ply", [o.ellipsoid for o in result.objects], object_colors([o.id for o in result.objects]))
     write_recording(rrd, cameras, images, detections, result, gt_records, report, args.spawn, args.serve)
 

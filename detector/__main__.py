@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--set", required=True, help="annotations.json of the set")
     e.add_argument("--out", required=True, help="predictions JSON to write")
     x = sub.add_parser("export", help="copy weights, optionally as float16")
-    x.add_argument("--weights", required=True, help="weights .safetensors to copy")
+    x.add_argument("--weights", required=True, help="weights .safetensors to copy, or a training checkpoint.pt")
     x.add_argument("--out", required=True, help="weights .safetensors to write (its .json beside it)")
     x.add_argument("--fp16", action="store_true", help="store floating-point tensors as float16")
     for p in (d, e):

@@ -48,12 +48,13 @@ from torch import Tensor, nn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.transform import resize_boxes
-from torchvision.ops import MultiScaleRoIAlign
 
 from quadric_slam.errors import GeometryError
 
 from .config import ModelConfig
-from .model import IMAGE_MEAN, IMAGE_STD, InputTransform, _check_targets, build_backbone, build_model, build_rpn
+from .ellipse_roi import FixedScaleRoIAlign
+from .model import (IMAGE_MEAN, IMAGE_STD, InputTransform, _check_targets, backbone_strides, build_backbone, build_model,
+                    build_rpn)
 from .mvee import DEFAULT_TOLERANCE, masks_to_ellipses
 
 ELLIPSE_RCNN = "ellipse_rcnn"
@@ -226,14 +227,14 @@ class MaskRCNNEllipseBaseline(nn.Module):
         self.mask_rcnn = MaskRCNN(
             backbone, num_classes=None,
             min_size=max(1, config.image_size), max_size=max(1, config.image_size), image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
-            box_roi_pool=MultiScaleRoIAlign(names, roi, 2),
+            box_roi_pool=FixedScaleRoIAlign(names, roi, 2, backbone_strides(config)),
             box_head=TwoMLPHead(ch * roi * roi, config.representation_size),
             box_predictor=FastRCNNPredictor(config.representation_size, config.num_classes),
             box_score_thresh=config.score_thresh, box_nms_thresh=config.nms_thresh,
             box_detections_per_img=config.detections_per_img,
             box_fg_iou_thresh=0.5, box_bg_iou_thresh=0.5,
             box_batch_size_per_image=config.box_batch_size_per_image, box_positive_fraction=0.25,
-            mask_roi_pool=MultiScaleRoIAlign(names, MASK_ROI_SIZE, 2),
+            mask_roi_pool=FixedScaleRoIAlign(names, MASK_ROI_SIZE, 2, backbone_strides(config)),
             mask_head=MaskRCNNHeads(ch, (ch,) * MASK_HEAD_LAYERS, 1),
             mask_predictor=MaskRCNNPredictor(ch, ch, config.num_classes),
         )

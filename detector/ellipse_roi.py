@@ -8,10 +8,13 @@ torchvision's RoIAlign over Q.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops.poolers import initLevelMapper
 
 from .ellipse_coder import boxes_to_squares, squares_to_boxes
 
@@ -66,6 +69,25 @@ def visible_ellipse_targets(ellipses: Tensor, boxes: Tensor, square_boxes: Tenso
     return (inside_ellipse & inside_box).to(ellipses.dtype)
 
 
+class FixedScaleRoIAlign(MultiScaleRoIAlign):
+    """torchvision's ``MultiScaleRoIAlign`` with the feature strides fixed when it is built.
+
+    torchvision infers each level's scale from the first batch it sees (feature size over the
+    largest image's size, rounded to a power of 2) and keeps it for every later call. With images
+    of one size that guess is right; at native scale a small image (a 103 x 67 probe, padded to
+    128 x 96) makes it wrong by a factor of 2, and every later image of the process is pooled from
+    the wrong place. The strides of a ResNet + FPN are known, so they are set here instead.
+    """
+
+    def __init__(self, featmap_names: list[str], output_size: int, sampling_ratio: int, strides: list[int]):
+        super().__init__(featmap_names, output_size, sampling_ratio)
+        if len(strides) != len(featmap_names) or any(s <= 0 or s & (s - 1) for s in strides):
+            raise ValueError(f"need one power-of-2 stride per feature map, got {strides} for {featmap_names}")
+        self.scales = [1.0 / s for s in strides]
+        self.map_levels = initLevelMapper(int(math.log2(strides[0])), int(math.log2(strides[-1])),
+                                          canonical_scale=self.canonical_scale, canonical_level=self.canonical_level)
+
+
 class SquareRoIAlign(nn.Module):
     """RoIAlign over the extended squares Q at several output sizes (e.g. 14 and 7), with zero
     padding of the cells outside the visible boxes when ``zero_padding``.
@@ -84,7 +106,7 @@ class SquareRoIAlign(nn.Module):
     """
 
     def __init__(self, featmap_names: list[str], output_sizes: tuple[int, ...], zero_padding: bool,
-                 sampling_ratio: int = 1, square: bool = True):
+                 strides: list[int], sampling_ratio: int = 1, square: bool = True):
         super().__init__()
         self.square = square
         self.output_sizes = tuple(int(s) for s in output_sizes)
@@ -92,7 +114,7 @@ class SquareRoIAlign(nn.Module):
         if any(big % s for s in self.output_sizes):
             raise ValueError(f"ellipse RoI sizes must divide the largest one, got {self.output_sizes}")
         self.zero_padding = zero_padding
-        self.pool = MultiScaleRoIAlign(featmap_names, big, sampling_ratio)
+        self.pool = FixedScaleRoIAlign(featmap_names, big, sampling_ratio, strides)
 
     def forward(self, features: dict[str, Tensor], boxes: list[Tensor],
                 image_shapes: list[tuple[int, int]]) -> tuple[list[Tensor], Tensor]:

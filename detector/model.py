@@ -25,12 +25,12 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
-from torchvision.ops import MultiScaleRoIAlign, batched_nms, clip_boxes_to_image
+from torchvision.ops import batched_nms, clip_boxes_to_image
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from .config import ModelConfig
 from .ellipse_coder import boxes_to_squares, decode_ellipses, encode_ellipses, offset_sigmas_to_ellipse_sigmas
-from .ellipse_roi import SquareRoIAlign, visible_ellipse_targets
+from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
 from .heads import EllipseHead, RefinementBoxHead
 from .losses import ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss, occlusion_loss
 
@@ -70,6 +70,11 @@ def build_backbone(config: ModelConfig) -> tuple[BackboneWithFPN, list[str]]:
     return backbone, [str(i) for i in range(len(layers))]
 
 
+def backbone_strides(config: ModelConfig) -> list[int]:
+    """Pixel strides of the RoI feature maps of :func:`build_backbone` (``layer{k}``: 2^(k+1))."""
+    return [2 ** (k + 1) for k in range(1, config.backbone_last_layer + 1)]
+
+
 def build_rpn(config: ModelConfig, channels: int, num_levels: int) -> RegionProposalNetwork:
     if len(config.anchor_sizes) != num_levels:
         raise ValueError(f"anchor_sizes needs one entry per FPN level ({num_levels}), got {len(config.anchor_sizes)}")
@@ -88,14 +93,15 @@ class EllipseRoIHeads(RoIHeads):
     """torchvision RoIHeads (sampling, box coder, fastrcnn_loss) extended by the ellipse stage."""
 
     def __init__(self, config: ModelConfig, channels: int, featmap_names: list[str]):
-        box_pool = MultiScaleRoIAlign(featmap_names, config.box_roi_size, 2)
+        strides = backbone_strides(config)
+        box_pool = FixedScaleRoIAlign(featmap_names, config.box_roi_size, 2, strides)
         box_head = RefinementBoxHead(channels, config.box_roi_size, config.representation_size, config.num_classes)
         super().__init__(box_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
                          batch_size_per_image=config.box_batch_size_per_image, positive_fraction=0.25,
                          bbox_reg_weights=None, score_thresh=config.score_thresh, nms_thresh=config.nms_thresh,
                          detections_per_img=config.detections_per_img)
         self.config = config
-        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding,
+        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding, strides,
                                           square=config.feature_region == "extended_square")
         self.ellipse_head = EllipseHead(config, channels)
 

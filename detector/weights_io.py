@@ -20,7 +20,7 @@ import torch
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import atomic_write_bytes, atomic_write_json
 
-from .config import ModelConfig
+from .config import ModelConfig, TrainConfig
 
 WEIGHTS_FORMAT = "ellipse-rcnn-weights"
 WEIGHTS_VERSION = 1
@@ -124,11 +124,27 @@ def load_state_into(model: torch.nn.Module, weights: LoadedWeights) -> None:
     _unwrap(model).load_state_dict(weights.state_dict, strict=True)
 
 
+def weights_from_checkpoint(path: str | Path) -> LoadedWeights:
+    """The model of a training checkpoint (``RUN_DIR/checkpoint.pt``, also of an unfinished or
+    interrupted run) as weights, with its training config and iteration in the metadata."""
+    from .train import load_checkpoint
+
+    ckpt = load_checkpoint(Path(path))
+    try:
+        train_cfg = TrainConfig.from_dict(ckpt["train_config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(str(path), None, "train_config", f"not a valid training config ({exc})") from None
+    meta = {"iterations": int(ckpt.get("iteration", 0)), "total_iters": int(ckpt.get("total_iters", 0)),
+            "train_config": train_cfg.to_dict(), "from_checkpoint": Path(path).name}
+    return LoadedWeights(dict(ckpt["model"]), train_cfg.model, meta, Path(path))
+
+
 def export_weights(src: str | Path, dst: str | Path, fp16: bool = False) -> tuple[Path, Path]:
-    """Copy a weights file (and its config) to ``dst``, with its floating-point tensors in float16
+    """Copy a weights file (and its config), or the model of a training checkpoint (``.pt``), to
+    ``dst``, with its floating-point tensors in float16
     when ``fp16`` (half the size; loading casts them back to the model's float32). Refuses a
     tensor that float16 cannot hold (a value over 65504)."""
-    weights = load_weights(src)
+    weights = weights_from_checkpoint(src) if Path(src).suffix == ".pt" else load_weights(src)
     state = dict(weights.state_dict)
     if fp16:
         for k, v in state.items():

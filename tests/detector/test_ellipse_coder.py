@@ -140,8 +140,8 @@ def test_square_roi_align_zeroes_features_outside_the_visible_box():
     torch.manual_seed(0)
     feats = {"0": torch.rand(1, 4, 32, 32) + 0.5}  # stride 4 on a 128x128 image, all positive
     boxes = [torch.tensor([[40.0, 50.0, 60.0, 58.0], [20.0, 30.0, 30.0, 60.0]])]  # squares inside the image
-    pad = SquareRoIAlign(["0"], (14, 7), zero_padding=True)
-    nopad = SquareRoIAlign(["0"], (14, 7), zero_padding=False)
+    pad = SquareRoIAlign(["0"], (14, 7), zero_padding=True, strides=[4])
+    nopad = SquareRoIAlign(["0"], (14, 7), zero_padding=False, strides=[4])
     (f14, f7), sq = pad(feats, boxes, [(128, 128)])
     (g14, g7), _ = nopad(feats, boxes, [(128, 128)])
     for f, g, n in ((f14, g14, 14), (f7, g7, 7)):

@@ -258,3 +258,21 @@ def test_a_12_megapixel_photo_with_big_fruit():
     got = out["ellipses"][np.lexsort(np.round(out["ellipses"][:, :2] / 50).T)]
     want = np.array(sorted(centres, key=lambda c: (c[1], c[0])), float)
     assert np.abs(got[:, :2] - want).max() < 3.0 and np.abs(got[:, 2] - 150).max() < 6.0
+
+
+def test_a_small_first_image_does_not_spoil_later_ones():
+    # torchvision's MultiScaleRoIAlign guesses the strides from its first batch and keeps them;
+    # a small padded image used to make that guess wrong for every later image
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=0, score_thresh=0.0)
+    model = build_model(cfg).eval()
+    big = torch.rand(3, 202, 308, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        fresh = model([big])[0]["scores"]
+        model([torch.rand(3, 67, 103)])
+        again = model([big])[0]["scores"]
+        model2 = build_model(cfg).eval()
+        model2.load_state_dict(model.state_dict())
+        model2([torch.rand(3, 67, 103)])  # a new model whose first image is small
+        after_small = model2([big])[0]["scores"]
+    assert torch.equal(fresh, again) and torch.equal(fresh, after_small)

@@ -51,8 +51,8 @@ def test_five_offset_model_predicts_no_visibility_scale():
 def test_resized_box_pools_the_box_not_the_square():
     feats = {"0": torch.arange(64.0).reshape(1, 1, 8, 8).repeat(1, 2, 1, 1)}
     box = [torch.tensor([[12.0, 2.0, 20.0, 30.0]])]  # a tall box on the stride-4 map of a 32x32 image
-    sq = SquareRoIAlign(["0"], (4, 2), zero_padding=True, square=True)
-    rb = SquareRoIAlign(["0"], (4, 2), zero_padding=True, square=False)
+    sq = SquareRoIAlign(["0"], (4, 2), zero_padding=True, strides=[4], square=True)
+    rb = SquareRoIAlign(["0"], (4, 2), zero_padding=True, strides=[4], square=False)
     (s4, _), squares = sq(feats, box, [(32, 32)])
     (r4, _), squares_r = rb(feats, box, [(32, 32)])
     assert torch.equal(squares, squares_r)  # the offsets' reference is the extended square either way

@@ -1,12 +1,31 @@
 """Fruit-scene renderer: the SOF analogue (2D sets) and the multi-view 3D test sets.
 
 ``python -m eval generate-fruit --out DIR [--train-images 3040] [--test-images 505]
-[--views-per-scene 4] [--scenes-3d 24] [--views-3d 3] [--views-3d-10 10] [--seed 0] [--workers 1]``
+[--views-per-scene 4] [--scenes-3d 24] [--views-3d 3] [--views-3d-10 10] [--only-3d]
+[--image-size 128] [--domain-randomize [--real-root DIR]] [--seed 0] [--workers 1]``
 
 A *scene* is a cluster of ellipsoidal fruit among leaves (planar lenses) and
 branches/stems (capsules), seen by pinhole cameras at known poses and rendered
-by exact ray casting (:mod:`eval.render`) at 128 x 128 with Lambertian shading,
-colour texture and an out-of-focus orchard background (:mod:`eval.textures`).
+by exact ray casting (:mod:`eval.render`) at 128 x 128 (``--image-size N``: N x N)
+with Lambertian shading, colour texture and an out-of-focus orchard background
+(:mod:`eval.textures`). ``--train-images 0`` / ``--test-images 0`` / ``--scenes-3d 0``
+skip that part (``--only-3d``: both 2D splits).
+
+- **Image size** ``--image-size N`` (default 128): the same scenes and cameras
+  (every random draw is independent of N), with the focal length times N/128 and
+  the principal point at ((N-1)/2, (N-1)/2), so every ellipse is the 128-px one
+  scaled about the top-left pixel corner: ``c' + 0.5 = (N/128)(c + 0.5)``, axes x
+  N/128. Sizes defined in pixels (the final blur, the background's blobs, trunks
+  and defocus) scale with N/128; noise grids are given per image. Visibility
+  (r_o, from the id buffer) is re-measured at N, so which objects pass the
+  r_o / pixel thresholds can differ by a few near the limits. ``gt.json`` does not
+  depend on N.
+- **Look** ``--domain-randomize`` (default off): the same fruit, branches, stems
+  and cameras, with 15-50 more leaves and 12-34 leaves between the cluster and
+  the cameras, randomised fruit colours and textures, sun (cast shadows) /
+  shade / overcast light and real-photo (train-split, fruit-free) or procedural
+  backgrounds; see :mod:`eval.domain_randomization`. Camera effects are left to
+  the detector's augmentation. ``--real-root`` (default ``../shared/data/real``).
 
 Parameter choices (the paper's SOF set was rendered in Unreal Engine; these are ours):
 
@@ -25,12 +44,12 @@ Parameter choices (the paper's SOF set was rendered in Unreal Engine; these are 
   interpenetration); a primary kind per cluster (75 % of its fruit; the rest random).
   Near-round fruit get a uniformly random rotation; elongated fruit hang with
   the long axis within 75 deg of vertical, random spin about it.
-- **Occluders**: 25-60 leaves (half-length 3.5-6.5 cm, half-width 0.4-0.55 of it,
+- **Occluders** (default look; more with ``--domain-randomize``): 25-60 leaves (half-length 3.5-6.5 cm, half-width 0.4-0.55 of it,
   random orientation, centres within the cluster radius + 7 cm and outside every
   fruit's bounding sphere), 1-3 branches (capsules, radius 0.6-1.5 cm, 30-80 cm
   long, through the upper part of the cluster, clear of every fruit) and one
   stem per fruit (radius 2-3 mm, 1.5-3.5 cm above the fruit).
-- **Cameras**: 128 x 128, principal point at the image centre (63.5, 63.5); one
+- **Cameras**: 128 x 128 (scaled as above), principal point at the image centre (63.5, 63.5); one
   focal length per scene chosen so the cluster's bounding sphere fills 75-105 %
   of the half-width at the scene's base distance d0 ~ U(max(0.3, R_occluders +
   0.05), 1.5) m; each view at d0 x U(0.85, 1.15) clipped to [0.3, 1.5] m,
@@ -38,8 +57,8 @@ Parameter choices (the paper's SOF set was rendered in Unreal Engine; these are 
   over 120 deg with +-8 deg jitter (3D sets), looking at the cluster centre
   (jitter 0.1 R), roll +-10 deg. The 3-view set's cameras are a subset (first,
   middle, last) of the 10-view set's.
-- **Light**: one sun direction per scene (elevation 20-80 deg), ambient 0.30-0.45,
-  diffuse 0.6-0.85; Lambertian for all; a small specular highlight on fruit.
+- **Light** (default look): one sun direction per scene (elevation 20-80 deg), ambient 0.30-0.45,
+  diffuse 0.6-0.85; Lambertian for all; a small specular highlight on fruit; no cast shadows.
 - **Annotations**: per view, the whole ellipse of every fruit by exact projection
   ``C* = P Q* P^T`` (``quadric_slam.ellipsoid.project_ellipsoids``); visible
   mask from the id buffer; r_o as in :mod:`eval.coco_io`. The COCO sets keep
@@ -50,15 +69,17 @@ Output layout: ``DIR/train/annotations.json`` + ``DIR/train/images/000000.png``.
 ``DIR/test``, and ``DIR/scenes3d_3view/setting_00/{view_000.png, ..., poses.json,
 gt.json}`` (+ ``DIR/scenes3d_3view/annotations.json`` over all its views, file
 names ``setting_00/view_000.png``), likewise ``DIR/scenes3d_10view``.
-Every scene is seeded from ``(seed, set, scene index)``: the bytes do not depend
-on the worker count.
+Every scene is seeded from ``(seed, set, scene index)`` (the domain-randomised
+look from its own stream of the same scene): the bytes do not depend on the
+worker count. With the default flags the output is byte-identical to the
+renderer before ``--image-size`` and ``--domain-randomize`` existed.
 """
 from __future__ import annotations
 
 import argparse
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import Pool
 from pathlib import Path
 
@@ -70,6 +91,7 @@ from tqdm import tqdm
 from quadric_slam.camera import Camera, look_at
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
 
+from . import domain_randomization as dr
 from .coco_io import CocoBuilder, gt_dict, object_annotations, poses_dict, to_uint8, write_json_atomic, write_png_atomic
 from .render import KIND_CAPSULE, KIND_ELLIPSOID, KIND_LEAF, Primitives, cast
 from .textures import hsv_color, orchard_background, value_noise
@@ -117,6 +139,7 @@ class FruitCluster:
     fruit_pattern: np.ndarray  # (N, 3, 4) three (frequency vector, phase) rows per fruit
     leaf_colors: np.ndarray  # (M, 3)
     capsule_colors: np.ndarray  # (K, 3)
+    dr: "dr.SceneLook | None" = field(default=None)  # domain-randomised look (None: the default look)
 
     @property
     def ellipsoids(self) -> list[Ellipsoid]:
@@ -273,11 +296,15 @@ def intrinsics(focal: float, size: int = IMAGE_SIZE) -> np.ndarray:
     return np.array([[focal, 0.0, c], [0.0, focal, c], [0.0, 0.0, 1.0]])
 
 
-def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int, arc_deg: tuple[float, float] | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int, arc_deg: tuple[float, float] | None = None,
+                   image_size: int = IMAGE_SIZE) -> tuple[np.ndarray, list[np.ndarray]]:
     """``K`` (3x3) and ``n_views`` camera_to_world poses around the cluster (see the module docstring).
 
     ``arc_deg=None``: azimuths sorted-uniform over a random arc of 60-200 deg; else
     evenly spaced over ``arc_deg[0]`` deg with ``+-arc_deg[1]`` deg jitter.
+    ``image_size``: K is for ``image_size`` x ``image_size`` images; the focal length
+    is the 128-px one times ``image_size / 128`` and the random draws do not depend
+    on it, so every size sees the same scene through the same cameras.
     """
     d_min = max(0.3, cluster.occluder_radius + 0.05)
     d0 = rng.uniform(d_min, max(d_min, 1.5))
@@ -299,11 +326,15 @@ def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int
         roll = Rotation.from_rotvec([0.0, 0.0, np.deg2rad(rng.uniform(-10, 10))]).as_matrix()
         c2w[:3, :3] = c2w[:3, :3] @ roll
         poses.append(c2w)
-    return intrinsics(focal), poses
+    return intrinsics(focal * (image_size / IMAGE_SIZE), image_size), poses
 
 
-def shade(cluster: FruitCluster, hits, background: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Colour image (H, W, 3) float in [0, 1] from the render buffers: Lambertian + texture, over ``background``."""
+def shade(cluster: FruitCluster, hits, background: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """Colour image (H, W, 3) float in [0, 1] from the render buffers: Lambertian + texture, over ``background``.
+
+    ``scale`` (image size / 128) scales the final blur's sigma (pixels); noise grids
+    are given in cells per image and so already look the same at every size.
+    """
     img = background.copy()
     light = cluster.light
     lam = np.einsum("hwi,i->hw", hits.normal, light)
@@ -347,17 +378,26 @@ def shade(cluster: FruitCluster, hits, background: np.ndarray, rng: np.random.Ge
         diffuse = cluster.ambient + cluster.diffuse * np.clip(lam[sel], 0, None)
         img[sel] = cluster.capsule_colors[i] * (diffuse * (1 + bark + 2 * grain[sel]))[:, None]
 
-    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.5)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.5 * scale)
     img += rng.standard_normal(img.shape).astype(np.float32) * 0.01
     return np.clip(img, 0.0, 1.0)
 
 
 def render_view(cluster: FruitCluster, camera: Camera, rng: np.random.Generator, prims: Primitives | None = None):
-    """Render one view: ``(rgb uint8 (H, W, 3), id buffer (H, W), whole ellipses (N, 5))``."""
+    """Render one view: ``(rgb uint8 (H, W, 3), id buffer (H, W), whole ellipses (N, 5))``.
+
+    The default look (:func:`shade` over :func:`eval.textures.orchard_background`), or
+    the domain-randomised one (:func:`eval.domain_randomization.shade_scene`) when
+    ``cluster.dr`` is set. Pixel-defined shading sizes scale with ``camera.width / 128``.
+    """
     prims = cluster.prims if prims is None else prims
     hits = cast(camera, prims)
-    background = orchard_background(rng, camera.height, camera.width)
-    rgb = to_uint8(shade(cluster, hits, background, rng))
+    scale = camera.width / IMAGE_SIZE
+    if cluster.dr is None:
+        background = orchard_background(rng, camera.height, camera.width, scale)
+        rgb = to_uint8(shade(cluster, hits, background, rng, scale))
+    else:
+        rgb = to_uint8(dr.shade_scene(cluster, hits, rng, scale, prims))
     ellipses = project_ellipsoids(cluster.ellipsoids, camera)
     return rgb, hits.object_ids, ellipses
 
@@ -371,16 +411,37 @@ def _scene_rng(seed: int, split: str, index: int, part: int) -> np.random.Genera
     return np.random.default_rng([int(seed), SPLIT_STREAM[split], int(index), int(part)])
 
 
+DR_PART = 1_000_000  # the scene-rng part of the domain-randomised look (views use parts 1, 2, ...)
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How scenes are rendered: image size (pixels, square) and the look."""
+
+    image_size: int = IMAGE_SIZE
+    domain_randomize: bool = False
+    real_root: str | None = None  # real-photo folder for domain-randomised backgrounds (None: the default location)
+
+
+def _scene(seed: int, split: str, index: int, n_min: int, n_max: int, n_views: int, opts: RenderOptions,
+           primary: str | None = None, arc_deg: tuple[float, float] | None = None) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+    """Cluster, K and poses of one scene; the geometry does not depend on ``opts`` (DR only adds leaves)."""
+    rng = _scene_rng(seed, split, index, 0)
+    cluster = sample_cluster(rng, n_min, n_max, primary=primary)
+    K, poses = sample_cameras(rng, cluster, n_views, arc_deg=arc_deg, image_size=opts.image_size)
+    if opts.domain_randomize:
+        cluster = dr.randomize_cluster(cluster, poses, _scene_rng(seed, split, index, DR_PART), opts.real_root)
+    return cluster, K, poses
+
+
 # ---------------------------------------------------------------------------------------------- 2D sets
 def _render_2d_scene(task: tuple) -> list[dict]:
     """Worker: render scene ``index`` of a 2D split; writes its PNGs, returns per-view records."""
-    out_dir, split, seed, index, first_image, n_views = task
-    rng = _scene_rng(seed, split, index, 0)
-    cluster = sample_cluster(rng, 6, 20)
-    K, poses = sample_cameras(rng, cluster, n_views)
+    out_dir, split, seed, index, first_image, n_views, opts = task
+    cluster, K, poses = _scene(seed, split, index, 6, 20, n_views, opts)
     records = []
     for v, c2w in enumerate(poses):
-        camera = Camera(K, IMAGE_SIZE, IMAGE_SIZE, c2w)
+        camera = Camera(K, opts.image_size, opts.image_size, c2w)
         rgb, ids, ellipses = render_view(cluster, camera, _scene_rng(seed, split, index, 1 + v))
         name = f"images/{first_image + v:06d}.png"
         write_png_atomic(Path(out_dir) / name, rgb)
@@ -399,35 +460,40 @@ def _pool_map(fn, tasks: list, workers: int, desc: str):
         yield from tqdm(pool.imap(fn, tasks, chunksize=1), total=len(tasks), desc=desc, unit="scene", file=sys.stderr)
 
 
-def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int, views_per_scene: int = 4, workers: int = 1) -> dict:
+def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int, views_per_scene: int = 4, workers: int = 1,
+                      opts: RenderOptions = RenderOptions()) -> dict:
     """Render ``n_images`` views (``views_per_scene`` per scene) into ``out_dir`` as a COCO+ellipse set."""
     out_dir = Path(out_dir)
+    size = opts.image_size
     tasks, first = [], 0
     for s in range(math.ceil(n_images / views_per_scene)):
         n_v = min(views_per_scene, n_images - first)
-        tasks.append((str(out_dir), split, seed, s, first, n_v))
+        tasks.append((str(out_dir), split, seed, s, first, n_v, opts))
         first += n_v
-    coco = CocoBuilder(f"fruit scenes ({split}), seed {seed}")
+    coco = CocoBuilder(f"fruit scenes ({split}), seed {seed}{_look_suffix(opts)}")
     scenes = []
     for (result,) in _pool_map(_render_2d_scene, tasks, workers, f"fruit {split}"):
         views = []
         for rec in result["views"]:
             anns = rec.pop("annotations")
-            coco.add_image(rec["file_name"], IMAGE_SIZE, IMAGE_SIZE, anns, scene=rec["scene"], view=rec["view"])
+            coco.add_image(rec["file_name"], size, size, anns, scene=rec["scene"], view=rec["view"])
             views.append(rec)
         scenes.append({"scene": len(scenes), "ellipsoids": result["gt"]["ellipsoids"], "views": views})
-    write_json_atomic(out_dir / "scenes.json", {"units": "m", "width": IMAGE_SIZE, "height": IMAGE_SIZE, "scenes": scenes})
+    write_json_atomic(out_dir / "scenes.json", {"units": "m", "width": size, "height": size, "scenes": scenes})
     coco.write(out_dir / "annotations.json")
     return coco.to_dict()
 
 
+def _look_suffix(opts: RenderOptions) -> str:
+    """Dataset-description suffix: empty for the default 128-px look (so its files stay as they were)."""
+    parts = ([f"{opts.image_size} px"] if opts.image_size != IMAGE_SIZE else []) + (["domain-randomised"] if opts.domain_randomize else [])
+    return "".join(f", {p}" for p in parts)
+
+
 # ---------------------------------------------------------------------------------------------- 3D sets
-def _setting_scene(seed: int, index: int, n_views: int) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+def _setting_scene(seed: int, index: int, n_views: int, opts: RenderOptions = RenderOptions()) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
     """Cluster, K and ``n_views`` poses of 3D setting ``index`` (primary kind cycles through KINDS)."""
-    rng = _scene_rng(seed, "3d", index, 0)
-    cluster = sample_cluster(rng, 8, 20, primary=KINDS[index % len(KINDS)])
-    K, poses = sample_cameras(rng, cluster, n_views, arc_deg=(120.0, 8.0))
-    return cluster, K, poses
+    return _scene(seed, "3d", index, 8, 20, n_views, opts, primary=KINDS[index % len(KINDS)], arc_deg=(120.0, 8.0))
 
 
 def _render_3d_setting(task: tuple) -> dict:
@@ -437,9 +503,10 @@ def _render_3d_setting(task: tuple) -> dict:
     ``folder/setting_XX``, or straight into ``out_root/folder`` when ``flat``) to a view count.
     The cameras of every count are picked evenly (first to last) from the largest count's.
     """
-    out_root, seed, index, view_counts, flat = task
+    out_root, seed, index, view_counts, flat, opts = task
+    size = opts.image_size
     n_max = max(view_counts.values())
-    cluster, K, poses = _setting_scene(seed, index, n_max)
+    cluster, K, poses = _setting_scene(seed, index, n_max, opts)
     gt = gt_dict(cluster.prims.centers, cluster.prims.radii, cluster.prims.rotations, cluster.kinds)
     rendered: dict[int, tuple] = {}
     result = {}
@@ -449,7 +516,7 @@ def _render_3d_setting(task: tuple) -> dict:
         views, records = [], []
         for v, k in enumerate(picks):
             if k not in rendered:
-                camera = Camera(K, IMAGE_SIZE, IMAGE_SIZE, poses[k])
+                camera = Camera(K, size, size, poses[k])
                 rendered[k] = render_view(cluster, camera, _scene_rng(seed, "3d", index, 1 + int(k)))
             rgb, ids, ellipses = rendered[k]
             name = f"view_{v:03d}.png"
@@ -457,27 +524,29 @@ def _render_3d_setting(task: tuple) -> dict:
             views.append((name, poses[k]))
             records.append({"file_name": f"setting_{index:02d}/{name}", "scene": index, "view": v,
                             "annotations": _view_annotations(cluster, ids, ellipses)})
-        write_json_atomic(setting / "poses.json", poses_dict(K, IMAGE_SIZE, IMAGE_SIZE, views), indent=1)
+        write_json_atomic(setting / "poses.json", poses_dict(K, size, size, views), indent=1)
         write_json_atomic(setting / "gt.json", gt, indent=1)
         result[folder] = records
     return result
 
 
-def write_example_scene(out_dir: str | Path, seed: int, index: int = 0, n_views: int = 4) -> None:
+def write_example_scene(out_dir: str | Path, seed: int, index: int = 0, n_views: int = 4, opts: RenderOptions = RenderOptions()) -> None:
     """One scene folder (``view_000.png``..., ``poses.json``, ``gt.json``) of 3D setting ``index`` in ``out_dir``."""
     out_dir = Path(out_dir)
-    _render_3d_setting((str(out_dir.parent), seed, index, {out_dir.name: n_views}, True))
+    _render_3d_setting((str(out_dir.parent), seed, index, {out_dir.name: n_views}, True, opts))
 
 
-def generate_3d_sets(out_dir: str | Path, n_settings: int, view_counts: dict[str, int], seed: int, workers: int = 1) -> None:
+def generate_3d_sets(out_dir: str | Path, n_settings: int, view_counts: dict[str, int], seed: int, workers: int = 1,
+                     opts: RenderOptions = RenderOptions()) -> None:
     """Render the multi-view 3D test sets: ``view_counts`` maps a folder name to its views per setting."""
     out_dir = Path(out_dir)
-    tasks = [(str(out_dir), seed, i, view_counts, False) for i in range(n_settings)]
-    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}") for folder, n in view_counts.items()}
+    size = opts.image_size
+    tasks = [(str(out_dir), seed, i, view_counts, False, opts) for i in range(n_settings)]
+    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}{_look_suffix(opts)}") for folder, n in view_counts.items()}
     for result in _pool_map(_render_3d_setting, tasks, workers, "fruit 3D"):
         for folder, records in result.items():
             for rec in records:
-                cocos[folder].add_image(rec["file_name"], IMAGE_SIZE, IMAGE_SIZE, rec["annotations"], scene=rec["scene"], view=rec["view"])
+                cocos[folder].add_image(rec["file_name"], size, size, rec["annotations"], scene=rec["scene"], view=rec["view"])
     for folder, coco in cocos.items():
         coco.write(out_dir / folder / "annotations.json")
 
@@ -485,12 +554,20 @@ def generate_3d_sets(out_dir: str | Path, n_settings: int, view_counts: dict[str
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval generate-fruit", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--train-images", type=int, default=3040)
-    p.add_argument("--test-images", type=int, default=505)
+    p.add_argument("--train-images", type=int, default=3040, help="views in DIR/train (0: skip the split)")
+    p.add_argument("--test-images", type=int, default=505, help="views in DIR/test (0: skip the split)")
     p.add_argument("--views-per-scene", type=int, default=4, help="views rendered per cluster in the 2D sets")
-    p.add_argument("--scenes-3d", type=int, default=24, help="3D settings (clusters)")
+    p.add_argument("--scenes-3d", type=int, default=24, help="3D settings (clusters; 0: skip the 3D sets)")
     p.add_argument("--views-3d", type=int, default=3, help="views per setting in DIR/scenes3d_<N>view (0: skip)")
     p.add_argument("--views-3d-10", type=int, default=10, help="views per setting of the second 3D set (0: skip)")
+    p.add_argument("--only-3d", action="store_true", help="write only the 3D sets (same as --train-images 0 --test-images 0)")
+    p.add_argument("--image-size", type=int, default=IMAGE_SIZE,
+                   help="render N x N pixels (focal length x N/128, principal point (N-1)/2: the same scenes and cameras at every size)")
+    p.add_argument("--domain-randomize", action="store_true",
+                   help="randomised look for training: fruit colours and textures, sun/shade/overcast light with cast "
+                        "shadows, real-photo backgrounds, denser foliage (see eval/domain_randomization.py)")
+    p.add_argument("--real-root", default=None,
+                   help=f"real-photo folder for --domain-randomize backgrounds (train splits only; default {dr.DEFAULT_REAL_ROOT})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--example-scene", type=int, metavar="N_VIEWS", default=0,
@@ -502,17 +579,22 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name.replace('_', '-')} must be >= 0")
     if args.views_per_scene < 1 or args.workers < 1:
         p.error("--views-per-scene and --workers must be >= 1")
+    if args.image_size < 16:
+        p.error("--image-size must be >= 16")
+    opts = RenderOptions(args.image_size, args.domain_randomize, args.real_root)
     out = Path(args.out)
     if args.example_scene:
-        write_example_scene(out, args.seed, args.example_index, args.example_scene)
+        write_example_scene(out, args.seed, args.example_index, args.example_scene, opts)
         return 0
+    if args.only_3d:
+        args.train_images = args.test_images = 0
     if args.train_images:
-        generate_2d_split(out / "train", "train", args.train_images, args.seed, args.views_per_scene, args.workers)
+        generate_2d_split(out / "train", "train", args.train_images, args.seed, args.views_per_scene, args.workers, opts)
     if args.test_images:
-        generate_2d_split(out / "test", "test", args.test_images, args.seed, args.views_per_scene, args.workers)
+        generate_2d_split(out / "test", "test", args.test_images, args.seed, args.views_per_scene, args.workers, opts)
     view_counts = {f"scenes3d_{n}view": n for n in (args.views_3d, args.views_3d_10) if n > 0}
     if args.scenes_3d and view_counts:
-        generate_3d_sets(out, args.scenes_3d, view_counts, args.seed, args.workers)
+        generate_3d_sets(out, args.scenes_3d, view_counts, args.seed, args.workers, opts)
     return 0
 
 

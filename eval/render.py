@@ -23,6 +23,11 @@ box for an ellipsoid, the bounding sphere's for a leaf, the end spheres' for a
 capsule); every (primitive, pixel-in-its-box) pair of a kind is then intersected
 in one vectorised call and a scatter-min keeps the nearest hit per pixel. There
 is no per-pixel or per-primitive Python loop.
+
+Shadow rays (:func:`shadowed`, used by the domain-randomised look): from any
+world points toward a directional light, through the same primitives and the
+same intersection functions, culled by bounding spheres in the plane
+perpendicular to the light.
 """
 from __future__ import annotations
 
@@ -312,3 +317,77 @@ def cast(camera: Camera, prims: Primitives, cull: bool = True) -> Hits:
         return a.reshape((h, w) + a.shape[1:])
 
     return Hits(grid(depth), grid(kind), grid(index), grid(point), grid(normal), grid(local), grid(dirs))
+
+
+def bounding_spheres(prims: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every primitive's bounding sphere: ``(centers (P, 3), radii (P,), kind (P,) KIND_*, index within its kind (P,))``.
+
+    Ellipsoids: centre and largest radius; leaves: centre and half-length (the lens
+    lies within it since half-width <= half-length); capsules: the segment's midpoint
+    and half its length plus the radius.
+    """
+    n, m, k = len(prims.centers), len(prims.leaf_centers), len(prims.capsule_p0)
+    mid = (prims.capsule_p0 + prims.capsule_p1) / 2 if k else np.zeros((0, 3))
+    cap_r = np.linalg.norm(prims.capsule_p1 - prims.capsule_p0, axis=1) / 2 + prims.capsule_radius if k else np.zeros(0)
+    centers = np.concatenate([prims.centers.reshape(-1, 3), prims.leaf_centers.reshape(-1, 3), mid.reshape(-1, 3)])
+    radii = np.concatenate([prims.radii.max(axis=1) if n else np.zeros(0), prims.leaf_half_length.reshape(-1), cap_r])
+    kind = np.concatenate([np.full(n, KIND_ELLIPSOID), np.full(m, KIND_LEAF), np.full(k, KIND_CAPSULE)]).astype(np.int8)
+    index = np.concatenate([np.arange(n), np.arange(m), np.arange(k)])
+    return centers, radii, kind, index
+
+
+def shadowed(points: np.ndarray, toward_light: np.ndarray, prims: Primitives, own_kind: np.ndarray | None = None,
+             own_index: np.ndarray | None = None, eps: float = 1e-5) -> np.ndarray:
+    """Shadow rays: ``(P,)`` bool, True where the ray from ``points[p]`` toward a directional light hits a primitive.
+
+    ``points`` (P, 3) world points, ``toward_light`` (3,) the direction toward the
+    light (a sun: every shadow ray is parallel). A point's own primitive
+    (``own_kind[p]``, ``own_index[p]``, as in :class:`Hits`) is skipped: self-shadowing
+    of a convex fruit is the Lambert term's job, and a leaf does not shadow itself.
+    The ray starts ``eps`` metres toward the light. Culling: in the plane
+    perpendicular to the light, a primitive can only block the points within its
+    bounding sphere's projected disc (found by one sort and a range search per
+    primitive, vectorised), and only points not in front of the whole sphere.
+    """
+    points = np.asarray(points, float).reshape(-1, 3)
+    n_pts = len(points)
+    out = np.zeros(n_pts, bool)
+    centers, radii, kinds, index = bounding_spheres(prims)
+    if n_pts == 0 or len(centers) == 0:
+        return out
+    light = np.asarray(toward_light, float) / np.linalg.norm(toward_light)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(light[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    a = np.cross(light, helper)
+    a /= np.linalg.norm(a)
+    b = np.cross(light, a)
+    pu, pv, pl = points @ a, points @ b, points @ light
+    su, sv, sl = centers @ a, centers @ b, centers @ light
+
+    order = np.argsort(pu, kind="stable")
+    pu_sorted = pu[order]
+    lo = np.searchsorted(pu_sorted, su - radii, side="left")
+    hi = np.searchsorted(pu_sorted, su + radii, side="right")
+    counts = np.maximum(hi - lo, 0)
+    prim = np.repeat(np.arange(len(centers)), counts)
+    starts = np.cumsum(counts) - counts
+    k = np.arange(counts.sum()) - np.repeat(starts, counts)
+    pt = order[np.repeat(lo, counts) + k]
+    keep = ((pu[pt] - su[prim]) ** 2 + (pv[pt] - sv[prim]) ** 2 <= radii[prim] ** 2) & (sl[prim] + radii[prim] > pl[pt])
+    if own_kind is not None and own_index is not None:
+        own_kind, own_index = np.asarray(own_kind).reshape(-1), np.asarray(own_index).reshape(-1)
+        keep &= ~((own_kind[pt] == kinds[prim]) & (own_index[pt] == index[prim]))
+    prim, pt = prim[keep], pt[keep]
+    origins = points[pt] + eps * light
+    fns = (
+        (KIND_ELLIPSOID, lambda o, d, i: intersect_ellipsoids(o, d, i, prims)),
+        (KIND_LEAF, lambda o, d, i: intersect_leaves(o, d, i, prims)[0]),
+        (KIND_CAPSULE, lambda o, d, i: intersect_capsules(o, d, i, prims)[0]),
+    )
+    for kind, fn in fns:
+        sel = kinds[prim] == kind
+        if not sel.any():
+            continue
+        q = pt[sel]
+        t = fn(origins[sel], np.broadcast_to(light, (len(q), 3)), index[prim[sel]])
+        out[q[np.isfinite(t)]] = True
+    return out

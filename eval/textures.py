@@ -44,9 +44,20 @@ def hsv_color(h: float, s: float, v: float) -> np.ndarray:
     return _hsv_to_rgb(float(h) % 1.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
 
 
-def orchard_background(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """An out-of-focus orchard: sky gradient, foliage blobs with gaps, trunks, grass at the bottom."""
+def orchard_background(rng: np.random.Generator, height: int, width: int, scale: float = 1.0) -> np.ndarray:
+    """An out-of-focus orchard: sky gradient, foliage blobs with gaps, trunks, grass at the bottom.
+
+    Positions and sizes defined in pixels (blob centres and axes, trunk positions,
+    widths and lean, the defocus blur) are drawn at the base resolution
+    ``(width / scale, height / scale)`` and multiplied by ``scale`` (the renderer
+    passes ``size / 128``), so a larger render shows the same picture, sharper.
+    """
     h, w = height, width
+    bw, bh = (w, h) if scale == 1.0 else (max(1, round(w / scale)), max(1, round(h / scale)))  # draws at base scale
+
+    def px(n) -> int:
+        return int(n) if scale == 1.0 else int(round(int(n) * scale))
+
     yy = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None, None]
     sky_top = np.array([0.45, 0.62, 0.88], np.float32) * rng.uniform(0.85, 1.1) if rng.random() < 0.7 else np.full(3, rng.uniform(0.6, 0.85), np.float32)
     sky_low = np.clip(sky_top + rng.uniform(0.1, 0.3), 0, 1)
@@ -66,15 +77,16 @@ def orchard_background(rng: np.random.Generator, height: int, width: int) -> np.
     # blobs of brighter / darker leaves
     for _ in range(int(rng.integers(25, 60))):
         color = hsv_color(rng.uniform(0.18, 0.36), rng.uniform(0.3, 0.85), rng.uniform(0.15, 0.7))
-        center = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-        axes = (int(rng.integers(3, 14)), int(rng.integers(2, 9)))
+        center = (px(rng.integers(0, bw)), px(rng.integers(0, bh)))
+        axes = (px(rng.integers(3, 14)), px(rng.integers(2, 9)))
         cv2.ellipse(img, center, axes, float(rng.uniform(0, 180)), 0, 360, color.tolist(), -1)
 
     # trunks and far branches
     for _ in range(int(rng.integers(0, 4))):
         color = hsv_color(rng.uniform(0.05, 0.1), rng.uniform(0.3, 0.6), rng.uniform(0.15, 0.4)).tolist()
-        x = int(rng.integers(0, w))
-        cv2.line(img, (x, h), (x + int(rng.integers(-20, 20)), int(rng.integers(0, h // 2))), color, int(rng.integers(2, 8)))
+        x = px(rng.integers(0, bw))
+        x1 = x + px(rng.integers(-20, 20))
+        cv2.line(img, (x, h), (x1, px(rng.integers(0, bh // 2))), color, max(1, px(rng.integers(2, 8))))
 
     # grass / ground at the bottom
     horizon = rng.uniform(0.65, 1.05)
@@ -82,7 +94,7 @@ def orchard_background(rng: np.random.Generator, height: int, width: int) -> np.
     g = np.clip((yy - horizon) * 8.0, 0, 1)
     img = img * (1 - g) + ground * (1 + 0.3 * value_noise(rng, h, w, 16)[..., None]) * g
 
-    sigma = rng.uniform(1.5, 3.5)  # out of focus
+    sigma = rng.uniform(1.5, 3.5) * scale  # out of focus
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 

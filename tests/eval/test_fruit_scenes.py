@@ -191,3 +191,78 @@ def test_generate_fruit_is_deterministic_and_consistent(tmp_path):
     p2 = json.loads((tmp_path / "a" / "scenes3d_2view" / "setting_00" / "poses.json").read_text())
     assert p2["views"][0]["camera_to_world"] == poses["views"][0]["camera_to_world"]
     assert p2["views"][1]["camera_to_world"] == poses["views"][2]["camera_to_world"]
+
+
+# reference of the default output, captured before --image-size / --domain-randomize existed
+_REFERENCE_ARGS = ["--train-images", "5", "--test-images", "2", "--views-per-scene", "3", "--scenes-3d", "2",
+                   "--views-3d", "2", "--views-3d-10", "3", "--seed", "11"]
+_REFERENCE_PIXELS = "c2f2a735384877eda16c908a61e2063de9c54892e920dee5508e6d671f506e10"
+_REFERENCE_ANNS = {"train": (39, 5885.916057, 25.832958), "test": (11, 1594.62699, 7.038944),
+                   "scenes3d_3view": (37, 5904.451812, 28.6316)}
+
+
+def test_default_output_is_unchanged(tmp_path):
+    import hashlib
+
+    import cv2
+
+    assert fs.main(["--out", str(tmp_path), *_REFERENCE_ARGS, "--workers", "1"]) == 0
+    h = hashlib.sha256()
+    for p in sorted(tmp_path.rglob("*.png")):
+        h.update(str(p.relative_to(tmp_path)).encode())
+        h.update(np.ascontiguousarray(cv2.imread(str(p), cv2.IMREAD_UNCHANGED)).tobytes())
+    assert h.hexdigest() == _REFERENCE_PIXELS
+    for split, (n, ell_sum, vis_sum) in _REFERENCE_ANNS.items():
+        anns = json.loads((tmp_path / split / "annotations.json").read_text())["annotations"]
+        assert len(anns) == n
+        assert sum(sum(a["ellipse"]) for a in anns) == pytest.approx(ell_sum, abs=1e-5)
+        assert sum(a["visibility"] for a in anns) == pytest.approx(vis_sum, abs=1e-5)
+    assert json.loads((tmp_path / "train" / "scenes.json").read_text())["width"] == 128
+
+
+def _scaled(e: np.ndarray, s: float) -> np.ndarray:
+    """An ellipse at 128 px seen at s x 128 px: pixel corners scale, centres sit at +0.5."""
+    return np.column_stack([s * (e[:, 0] + 0.5) - 0.5, s * (e[:, 1] + 0.5) - 0.5, s * e[:, 2], s * e[:, 3], e[:, 4]])
+
+
+@pytest.mark.parametrize("size", [256, 512])
+def test_image_size_keeps_the_geometry(size):
+    s = size / 128
+    for split, n_min, primary, arc in (("train", 6, None, None), ("3d", 8, "pear", (120.0, 8.0))):
+        c0, k0, p0 = fs._scene(3, split, 1, n_min, 20, 3, fs.RenderOptions(), primary, arc)
+        c1, k1, p1 = fs._scene(3, split, 1, n_min, 20, 3, fs.RenderOptions(size), primary, arc)
+        np.testing.assert_array_equal(c0.prims.centers, c1.prims.centers)
+        assert all(np.array_equal(a, b) for a, b in zip(p0, p1))
+        np.testing.assert_allclose(k1, [[k0[0, 0] * s, 0, (size - 1) / 2], [0, k0[1, 1] * s, (size - 1) / 2], [0, 0, 1]])
+        for a, b in zip(p0, p1):
+            e0 = project_ellipsoids(c0.ellipsoids, Camera(k0, 128, 128, a))
+            e1 = project_ellipsoids(c1.ellipsoids, Camera(k1, size, size, b))
+            np.testing.assert_allclose(e1, _scaled(e0, s), rtol=1e-9, atol=1e-7)
+
+
+def test_image_size_in_the_files_and_only_3d(tmp_path):
+    args = ["--train-images", "2", "--views-per-scene", "2", "--test-images", "0", "--scenes-3d", "1",
+            "--views-3d", "2", "--views-3d-10", "0", "--seed", "5"]
+    assert fs.main(["--out", str(tmp_path / "a"), *args]) == 0
+    assert fs.main(["--out", str(tmp_path / "b"), *args, "--image-size", "256"]) == 0
+    for sub in ("train/annotations.json", "scenes3d_2view/annotations.json"):
+        a, b = (json.loads((tmp_path / r / sub).read_text()) for r in "ab")
+        assert {(im["width"], im["height"]) for im in b["images"]} == {(256, 256)}
+        ea = {(x["image_id"], x["object_id"]): x["ellipse"] for x in a["annotations"]}
+        eb = {(x["image_id"], x["object_id"]): x["ellipse"] for x in b["annotations"]}
+        common = sorted(set(ea) & set(eb))
+        assert len(common) >= 0.8 * max(len(ea), len(eb))  # visibility is resampled at the new size; geometry is not
+        np.testing.assert_allclose([eb[k] for k in common], _scaled(np.array([ea[k] for k in common]), 2.0), atol=1e-6)
+    pa, pb = (json.loads((tmp_path / r / "scenes3d_2view/setting_00/poses.json").read_text()) for r in "ab")
+    assert (pb["width"], pb["height"]) == (256, 256) and pb["K"][0][2] == 127.5
+    assert pb["K"][0][0] == pytest.approx(2 * pa["K"][0][0])
+    assert (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes() == (tmp_path / "b/scenes3d_2view/setting_00/gt.json").read_bytes()
+    assert json.loads((tmp_path / "b/train/scenes.json").read_text())["width"] == 256
+    import cv2
+
+    assert cv2.imread(str(tmp_path / "b/train/images/000001.png")).shape == (256, 256, 3)
+    # only the 3D sets: --only-3d, or --train-images 0 --test-images 0; same setting as with the 2D sets
+    assert fs.main(["--out", str(tmp_path / "c"), *args, "--only-3d"]) == 0
+    assert not (tmp_path / "c" / "train").exists() and not (tmp_path / "c" / "test").exists()
+    assert (tmp_path / "c/scenes3d_2view/setting_00/gt.json").read_bytes() == (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes()
+    assert (tmp_path / "c/scenes3d_2view/setting_00/view_001.png").read_bytes() == (tmp_path / "a/scenes3d_2view/setting_00/view_001.png").read_bytes()

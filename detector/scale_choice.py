@@ -6,7 +6,8 @@ about 0.55-1.8x). A photo's objects may be 8 px or 1,000 px across, so the detec
 image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found), each on at most a
 few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
 inside the band the model was trained on votes for the objects' native size. The probe with the
-largest sum of such scores wins, and the working scale brings the median native size of its votes
+largest support wins (the sum of its votes' scores, each weighted by how close its size is to
+``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the working scale brings the median native size of its votes
 to ``fruit_px`` (:func:`choose_working_scale`). A working scale within 1.25x of the winning probe's
 is snapped to it, so a probe that covered the whole image is reused as the final pass.
 
@@ -19,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 PROBE_SCORE = 0.5  # a probe detection votes when its score is at least this
-BAND = (0.45, 2.2)  # ... and its diameter at the probe scale is within these multiples of fruit_px
+BAND = (0.5, 2.0)  # ... and its diameter at the probe scale is within these multiples of fruit_px
+SIZE_SIGMA = 0.35  # log-size width of a vote's weight around fruit_px (the training jitter is 0.55-1.8x)
 LADDER = 3.0  # ratio between probe scales
 MIN_PROBE_SIDE = 96  # px: no probe at a scale where the image's longer side falls below this
 SNAP = 1.25  # a working scale within this factor of the winning probe's scale is snapped to it
@@ -42,7 +44,13 @@ class Probe:
         return (np.asarray(self.scores) >= PROBE_SCORE) & (d >= BAND[0] * fruit_px) & (d <= BAND[1] * fruit_px)
 
     def support(self, fruit_px: float) -> float:
-        return float(np.asarray(self.scores)[self.votes(fruit_px)].sum())
+        """Sum over the votes of score x closeness of the size to ``fruit_px`` (a log-normal bump of
+        width ``SIZE_SIGMA``): a probe that sees the objects at the trained size outweighs one that
+        sees parts of objects that are too large for it, or too small."""
+        v = self.votes(fruit_px)
+        d = np.asarray(self.diameters, float)[v] * self.scale
+        closeness = np.exp(-0.5 * (np.log(d / fruit_px) / SIZE_SIGMA) ** 2)
+        return float((np.asarray(self.scores)[v] * closeness).sum())
 
 
 def probe_scales(width: int, height: int, upscale: bool = False) -> list[float]:

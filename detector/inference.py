@@ -179,11 +179,15 @@ class EllipseDetector:
         return jobs, whole
 
     def _run_jobs(self, jobs: list, batch_size: int) -> list[dict]:
-        """Run the model on every job's crop (batches of similar sizes); detections in input pixels."""
-        order = sorted(range(len(jobs)), key=lambda j: jobs[j][1].shape[:2])
+        """Run the model on every job's crop; detections in input pixels. A batch holds crops of one
+        size only: the model pads a batch to its largest image, so a small probe batched with a
+        full tile would cost a full tile."""
+        by_shape: dict[tuple[int, int], list[int]] = {}
+        for j, job in enumerate(jobs):
+            by_shape.setdefault(tuple(job[1].shape[:2]), []).append(j)
+        batches = [idx[i:i + batch_size] for idx in by_shape.values() for i in range(0, len(idx), batch_size)]
         results: list[dict | None] = [None] * len(jobs)
-        for start in range(0, len(order), batch_size):
-            idx = order[start:start + batch_size]
+        for idx in batches:
             tensors = [image_to_tensor(jobs[j][1]).to(self.device) for j in idx]
             for j, pred in zip(idx, self.model(tensors)):
                 _, _, back, tile, (sw, sh) = jobs[j]

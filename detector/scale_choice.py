@@ -8,8 +8,9 @@ few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at it
 inside the band the model was trained on votes for the objects' native size. The probe with the
 largest support wins (the sum of its votes' scores, each weighted by how close its size is to
 ``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the working scale brings the median native size of its votes
-to ``fruit_px`` (:func:`choose_working_scale`). A working scale within 1.25x of the winning probe's
-is snapped to it, so a probe that covered the whole image is reused as the final pass.
+to ``fruit_px`` (:func:`choose_working_scale`). A working scale close to the winning probe's
+(``SNAP_DOWN`` / ``SNAP_UP``) is snapped to it, so a probe that covered the whole image is reused as
+the final pass.
 
 With no confident detection at any probe, the image is taken at native scale.
 """
@@ -24,7 +25,11 @@ BAND = (0.5, 2.0)  # ... and its diameter at the probe scale is within these mul
 SIZE_SIGMA = 0.35  # log-size width of a vote's weight around fruit_px (the training jitter is 0.55-1.8x)
 LADDER = 3.0  # ratio between probe scales
 MIN_PROBE_SIDE = 96  # px: no probe at a scale where the image's longer side falls below this
-SNAP = 1.25  # a working scale within this factor of the winning probe's scale is snapped to it
+# A working scale within these factors of the winning probe's scale is snapped to it (and the probe
+# reused): below it (objects larger than fruit_px) up to SNAP_DOWN, saving a pass at no loss (the
+# training jitter covers 1.8x); above it (small objects, worth upsampling) only up to SNAP_UP.
+SNAP_DOWN = 1.45
+SNAP_UP = 1.25
 MIN_SCALE, MAX_SCALE = 1.0 / 64, 4.0
 
 
@@ -76,6 +81,6 @@ def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, P
         return 1.0, native
     median = float(np.median(np.asarray(best.diameters, float)[best.votes(fruit_px)]))
     scale = float(np.clip(fruit_px / median, MIN_SCALE, MAX_SCALE))
-    if max(scale, best.scale) / min(scale, best.scale) <= SNAP:
+    if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP:
         return best.scale, best if best.whole_image else None
     return scale, None

@@ -276,3 +276,21 @@ def test_a_small_first_image_does_not_spoil_later_ones():
         model2([torch.rand(3, 67, 103)])  # a new model whose first image is small
         after_small = model2([big])[0]["scores"]
     assert torch.equal(fresh, again) and torch.equal(fresh, after_small)
+
+
+def test_export_from_a_training_checkpoint(tmp_path):
+    from detector.train import save_checkpoint
+    from detector.weights_io import export_weights, load_weights
+
+    cfg = ModelConfig(image_size=0)
+    model = build_model(cfg)
+    from detector.config import TrainConfig
+    tc = TrainConfig(model=cfg)
+    save_checkpoint(tmp_path / "checkpoint.pt", iteration=7, total_iters=10, train_config=tc.to_dict(),
+                    model=model.state_dict())
+    w, _ = export_weights(tmp_path / "checkpoint.pt", tmp_path / "w.safetensors", fp16=True)
+    loaded = load_weights(w)
+    assert loaded.config.image_size == 0 and loaded.metadata["iterations"] == 7
+    k = "backbone.body.conv1.weight"
+    assert loaded.state_dict[k].dtype.is_floating_point
+    assert np.allclose(loaded.state_dict[k].float().numpy(), model.state_dict()[k].half().float().numpy())

@@ -77,6 +77,10 @@ class ModelConfig:
     ellipse_loss_weight: float = 1.0
     occlusion_loss_weight: float = 1.0
     # inference
+    # score = sigmoid(z - score_logit_shift), z the classifier's object-vs-background logit margin:
+    # a calibration fitted after training (eval.score_calibration) so that 0.5 is the F1-best
+    # operating point on the validation photos; 0 = the softmax of the paper
+    score_logit_shift: float = 0.0
     score_thresh: float = 0.05
     nms_thresh: float = 0.5
     detections_per_img: int = 50

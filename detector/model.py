@@ -17,7 +17,6 @@ One object class (``num_classes == 2``: background + object), as in all the pape
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models import resnet
 from torchvision.models.detection.anchor_utils import AnchorGenerator
@@ -167,7 +166,9 @@ class EllipseRoIHeads(RoIHeads):
 
     def postprocess(self, out: dict[str, Tensor], refined: list[Tensor], regions: list[Tensor],
                     squares: Tensor) -> list[dict[str, Tensor]]:
-        scores = F.softmax(out["class_logits"], dim=-1)[:, 1]
+        logits = out["class_logits"]
+        # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
+        scores = torch.sigmoid(logits[:, 1] - logits[:, 0] - self.config.score_logit_shift)
         ellipses = decode_ellipses(out["offsets"], squares)
         sigmas = (offset_sigmas_to_ellipse_sigmas(out["offsets"], out["laplace_scales"], squares)
                   if "laplace_scales" in out else None)

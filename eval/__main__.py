@@ -17,6 +17,7 @@ COMMANDS = {
     "tables": ("eval.tables", "train, evaluate and tabulate every row of the paper's 2D tables (make tables)"),
     "fddb-cv": ("eval.fddb", "FDDB 10-fold cross-validation (train on nine folds, test on the tenth; Table FDDB)"),
     "real-photos": ("eval.real_photos", "run a detector on a split of real photos (ACFR apples, Pear640) and score it"),
+    "calibrate-scores": ("eval.score_calibration", "fit the detector's score calibration (0.5 = best F1) on validation photos"),
     "rof-table": ("eval.rof_table", "Table ROF (tab:real): real-photos metrics beside the paper's rows"),
 }
 

@@ -294,3 +294,19 @@ def test_export_from_a_training_checkpoint(tmp_path):
     k = "backbone.body.conv1.weight"
     assert loaded.state_dict[k].dtype.is_floating_point
     assert np.allclose(loaded.state_dict[k].float().numpy(), model.state_dict()[k].half().float().numpy())
+
+
+def test_score_logit_shift_moves_scores_but_not_their_order():
+    import dataclasses
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=0, score_thresh=0.0)
+    model = build_model(cfg).eval()
+    shifted = build_model(dataclasses.replace(cfg, score_logit_shift=1.0)).eval()
+    shifted.load_state_dict(model.state_dict())
+    img = torch.rand(3, 96, 128, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        a, b = model([img])[0], shifted([img])[0]
+    assert torch.allclose(a["boxes"], b["boxes"]) and len(a["scores"]) > 3
+    expect = torch.sigmoid(torch.logit(a["scores"].double()) - 1.0).float()
+    assert torch.allclose(b["scores"], expect, atol=1e-5)

@@ -62,6 +62,17 @@ WEB_VIEWER_PORT = 9090  # --serve: the web viewer's HTTP port; its gRPC data ser
 PROG = "localize"
 
 
+def score_fraction(text: str) -> float:
+    """argparse type: a score threshold in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Locate ellipsoidal objects in 3D from posed images "
                                 "(Ellipse R-CNN detections fused through dual quadrics).")
@@ -74,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="detector working scale (model px per image px); default: chosen per image from probe passes")
     size.add_argument("--fruit-px", type=positive_float, default=None,
                       help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
+    p.add_argument("--score-thresh", type=score_fraction, default=None,
+                   help=f"use detections scoring at least this (default {DEFAULT_SCORE_THRESH} for the detector's own; "
+                        "with --detections, all unless given; detections without a score are kept)")
     p.add_argument("--gt", help="gt.json: ground truth; adds the errors to report.md and fruit.csv and writes report.json")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
@@ -142,22 +156,29 @@ def prediction_to_detections(pred: dict) -> list[Detection]:
             for k in range(len(pred["ellipses"]))]
 
 
+#: detections of the shipped detector below this score are not used (its scores are calibrated so that
+#: 0.5 is the F1-best operating point on the validation photos; see README, "Your own photos")
+DEFAULT_SCORE_THRESH = 0.5
+
+
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,
-                  fruit_px: float | None = None) -> dict[str, list[Detection]]:
+                  fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
     """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image; ``scale`` /
-    ``fruit_px`` set the working scale (native-scale models; default: automatic per image)."""
+    ``fruit_px`` set the working scale (native-scale models; default: automatic per image);
+    detections scoring below ``score_thresh`` are dropped (None: the model's own threshold)."""
     from tqdm import tqdm
 
-    return {name: prediction_to_detections(detector.predict([images[name]], scale=scale, fruit_px=fruit_px)[0])
+    return {name: prediction_to_detections(detector.predict([images[name]], scale=scale, fruit_px=fruit_px,
+                                                            score_thresh=score_thresh)[0])
             for name in tqdm(list(images), desc="detecting", unit="image", file=sys.stderr, disable=not progress)}
 
 
 def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool, scale: float | None = None,
-                 fruit_px: float | None = None) -> dict[str, list[Detection]]:
+                 fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
-    return detect_images(EllipseDetector.load(weights), images, progress, scale, fruit_px)
+    return detect_images(EllipseDetector.load(weights), images, progress, scale, fruit_px, score_thresh)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -262,8 +283,12 @@ def run(args: argparse.Namespace) -> int:
         detections = load_detections(args.detections)
         check_detections_match_poses(detections, cameras, str(args.detections))
         check_object_ids(detections, str(args.detections))
+        if args.score_thresh is not None:
+            detections = {n: [d for d in ds if d.score is None or d.score >= args.score_thresh]
+                          for n, ds in detections.items()}
     else:
-        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px)
+        thresh = DEFAULT_SCORE_THRESH if args.score_thresh is None else args.score_thresh
+        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh)
     detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
 
     # 2. compute

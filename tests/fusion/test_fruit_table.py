@@ -55,3 +55,24 @@ def test_summary_names_the_least_certain_fruit_and_handles_none():
     assert "least certain is fruit 1" in summary_markdown(rows, 0)
     assert rows[0]["mean_score"] is None and fruit_csv(rows, False).splitlines()[1].split(",")[11] == ""
     assert "No fruit was localized" in summary_markdown([], 3)
+
+
+def test_score_thresh_drops_low_scores_from_given_detections(scene_dir, tmp_path):  # noqa: F811
+    import json
+    import shutil
+
+    d = tmp_path / "scene"
+    shutil.copytree(scene_dir, d)
+    doc = json.loads((d / "detections.json").read_text())
+    n_before = sum(len(v["detections"]) for v in doc["views"])
+    for v in doc["views"]:
+        v["detections"][0]["score"] = 0.1
+        for det in v["detections"][1:]:
+            det["score"] = 0.9
+    (d / "detections.json").write_text(json.dumps(doc))
+    out = tmp_path / "out"
+    assert main(_args(d, out, "--score-thresh", "0.5", gt=False)) == 0
+    used = json.loads((out / "detections.json").read_text())
+    scores = [det["score"] for v in used["views"] for det in v["detections"]]
+    assert len(scores) == n_before - len(doc["views"]) and min(scores) == 0.9
+    assert main(_args(d, tmp_path / "bad", "--score-thresh", "1.5", gt=False)) == 2

@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
-from fusion.localize import detect_images, read_images  # noqa: E402
+from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images  # noqa: E402
 from fusion.pipeline import localize_detections  # noqa: E402
 from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds  # noqa: E402
 from quadric_slam.ellipsoid import project_ellipsoids  # noqa: E402
@@ -93,10 +93,13 @@ def seen_in_views(root: Path) -> dict[str, dict[int, set[str]]]:
 
 
 class DetectionCache:
-    """Detector outputs per (weights, setting) as detections.json files under ``folder``."""
+    """Detector outputs per (weights, setting) as detections.json files under ``folder`` (every
+    detection above the model's own threshold, so one cache serves any ``score_thresh``); ``get``
+    returns those scoring at least ``score_thresh``."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, score_thresh: float = DEFAULT_SCORE_THRESH):
         self.folder = folder
+        self.score_thresh = float(score_thresh)
         self._detectors: dict[str, object] = {}
         self._tags: dict[str, str] = {}
 
@@ -110,11 +113,11 @@ class DetectionCache:
                 self._detectors[tag] = EllipseDetector.load(weights)
             det = self._detectors[tag]
             images = images_of()
-            out = detect_images(det, {name: images[name] for name in cameras})
+            out = detect_images(det, {name: images[name] for name in cameras}, score_thresh=None)
             path.parent.mkdir(parents=True, exist_ok=True)
             save_detections(path, out)
         dets = load_detections(path)
-        return {n: list(dets.get(n, [])) for n in cameras}
+        return {n: [d for d in dets.get(n, []) if d.score is None or d.score >= self.score_thresh] for n in cameras}
 
 
 def gt_ellipse_detections(cameras, gt_records, seen: dict[int, set[str]]) -> dict[str, list[Detection]]:
@@ -236,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", help="keep (and reuse) the detections here (default: a temporary folder)")
     p.add_argument("--max-settings", type=int, help="only the first N settings of each set (smoke tests)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    p.add_argument("--score-thresh", type=float, default=DEFAULT_SCORE_THRESH,
+                   help=f"fuse detections scoring at least this (default {DEFAULT_SCORE_THRESH}, as localize)")
     return p
 
 
@@ -254,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         rows_spec.append(("Mask R-CNN+, 3 views", "scenes", "baseline", False))
     tmp = None
     cache_dir = Path(args.cache_dir) if args.cache_dir else Path(tmp := tempfile.mkdtemp(prefix="eval3d_dets_"))
-    cache = DetectionCache(cache_dir)
+    cache = DetectionCache(cache_dir, args.score_thresh)
     weights_of = {"ellipse_rcnn": args.weights, "baseline": args.baseline_weights, "gt": None}
     try:
         sets = {key: Path(getattr(args, key)) for key in ("scenes", "scenes10") if getattr(args, key)}
@@ -281,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
-    doc = {"command": command_line(),
+    doc = {"command": command_line(), "score_thresh": args.score_thresh,
            "weights_sha256": {w: sha256_prefix(w) for w in (args.weights, args.baseline_weights) if w},
            "n_settings": len(settings["scenes"]), "paper": {k: dict(zip(("rotation_error_deg", "position_error_cm",
                                                                          "size_error_percent"), v)) for k, v in PAPER_3D.items()},

@@ -37,7 +37,7 @@ from .weights_io import build_model_from_weights
 #: at most this many tiles per probe pass (those nearest the image centre)
 MAX_PROBE_TILES = 4
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "fruit_128px.safetensors"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "fruit.safetensors"
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:

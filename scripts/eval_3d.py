@@ -43,6 +43,7 @@ counted apart. **False objects** = estimates with no GT match, summed over setti
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import sys
@@ -105,7 +106,9 @@ class DetectionCache:
 
     def get(self, weights: str, setting: Path, cameras, images_of) -> dict[str, list[Detection]]:
         tag = self._tags.setdefault(weights, sha256_prefix(weights))
-        path = self.folder / tag / setting.parent.name / f"{setting.name}.json"
+        # the scene set's full path, not its folder name: two sets may both be called scenes3d_3view
+        set_tag = hashlib.sha256(str(setting.parent.resolve()).encode()).hexdigest()[:12]
+        path = self.folder / tag / f"{setting.parent.name}_{set_tag}" / f"{setting.name}.json"
         if not path.is_file():
             if tag not in self._detectors:
                 from detector.inference import EllipseDetector

@@ -156,9 +156,11 @@ def prediction_to_detections(pred: dict) -> list[Detection]:
             for k in range(len(pred["ellipses"]))]
 
 
-#: detections of the shipped detector below this score are not used (its scores are calibrated so that
-#: 0.5 is the F1-best operating point on the validation photos; see README, "Your own photos")
-DEFAULT_SCORE_THRESH = 0.5
+#: detections of the shipped detector below this score are not fused. Chosen on the validation scenes
+#: (data/val3d_128 and data/val3d_512, 12 settings x 3 views each, seed 7; results/val3d/): against 0.5
+#: (the calibrated F1-best point of single photos) it finds 11-12 % more of the fruit with as few false
+#: objects, because a fruit needs only two of its views and a false detection rarely finds a partner.
+DEFAULT_SCORE_THRESH = 0.3
 
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,

@@ -152,10 +152,12 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                           [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
     localizable = sorted(i for i, views in seen.items() if len(views) >= 2)
+    in_all_views = {i for i, views in seen.items() if len(views) == len(cameras)}
     matched = {r["gt_id"] for r in report["objects"]}
     radii = {r.id: np.sort(r.ellipsoid.radii) for r in gt_records}
     return {"setting": setting.name, "n_views": len(cameras), "n_detections": result.n_detections,
             "n_localizable_gt": len(localizable), "n_localizable_matched": len(matched & set(localizable)),
+            "n_all_views_gt": len(in_all_views), "n_all_views_matched": len(matched & in_all_views),
             "n_matched_seen_in_fewer": len(matched - set(localizable)) if seen else 0,
             "n_false": len(report["false_objects"]), "pipeline_s": seconds,
             "gt_kinds_ratio": [[k, float(radii[r.id][1] / radii[r.id][2])] for r, k in zip(gt_records, kinds) if k],
@@ -171,6 +173,8 @@ def summarise(settings: list[dict]) -> dict:
            "n_matched": sum(s["report"]["n_matched"] for s in settings),
            "n_localizable_gt": n_loc,
            "recall": (sum(s["n_localizable_matched"] for s in settings) / n_loc) if n_loc else None,
+           "found_of_seen_in_all_views": (sum(s.get("n_all_views_matched", 0) for s in settings)
+                                          / max(1, sum(s.get("n_all_views_gt", 0) for s in settings))),
            "n_matched_seen_in_fewer_views": sum(s["n_matched_seen_in_fewer"] for s in settings),
            "false_objects": sum(s["n_false"] for s in settings),
            "false_objects_per_setting": float(np.mean([s["n_false"] for s in settings])),
@@ -201,22 +205,24 @@ def markdown(doc: dict) -> str:
              f"Command: `{doc['command']}`", "",
              "Weights: " + ", ".join(f"`{w}` (sha256 {h})" for w, h in doc["weights_sha256"].items()), "",
              "| Method | rotation (deg) | position (cm) | size (%) | long axis, elongated kinds (deg) | recall | "
-             "false objects (total / per setting) | matched / GT | spheres left out |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "found of those seen in all views | false objects (total / per setting) | matched / GT | spheres left out |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["rows"]:
         s = r["summary"]
         m = s["mean"]
         lines.append(f"| {r['label']} | {_f(m['rotation_error_deg'])} | {_f(m['position_error_cm'], '.2f')} | "
                      f"{_f(m['size_error_percent'])} | {_f(s['elongated_mean']['long_axis_error_deg'])} | "
-                     f"{_f(None if s['recall'] is None else 100 * s['recall'])} % | {s['false_objects']} / "
+                     f"{_f(None if s['recall'] is None else 100 * s['recall'])} % | "
+                     f"{_f(100 * s.get('found_of_seen_in_all_views', float('nan')))} % | {s['false_objects']} / "
                      f"{s['false_objects_per_setting']:.2f} | {s['n_matched']} / {s['n_ground_truth']} | "
                      f"{m['rotation_excluded_spheres']} |")
     for name, (rot, pos, size) in PAPER_3D.items():
-        lines.append(f"| *paper: {name}* | {rot:.1f} | {pos:.1f} | {size:.1f} | | | | | |")
+        lines.append(f"| *paper: {name}* | {rot:.1f} | {pos:.1f} | {size:.1f} | | | | | | |")
     lines += ["", f"{doc['n_settings']} settings per row. Errors are pooled over the matched objects of all settings "
               "(Hungarian on centre distance, gated at 2 x the GT mean radius: fusion/report.py, as `localize --gt`). "
               "Rotation: spheres (three GT radii within 5 %) left out. Recall: matched GT objects among those the "
-              "scene set's annotations.json lists in >= 2 views (visible fraction >= 0.3, >= 10 visible px). "
+              "scene set's annotations.json lists in >= 2 views (visible fraction >= 0.3, >= 10 visible px); found of those "
+              "seen in all views: the same among the objects it lists in every view. "
               "False objects: estimates matched to no GT object.", ""]
     for r in doc["rows"]:
         s = r["summary"]

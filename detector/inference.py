@@ -149,8 +149,8 @@ class EllipseDetector:
         return out
 
     # ------------------------------------------------------------------ native-scale models
-    def _tile_jobs(self, k: int, image: np.ndarray, scale: float, max_tiles: int | None = None) -> tuple[list, bool]:
-        """The tiles of image ``k`` at ``scale``: ``([(k, crop, a_back, tile, (sw, sh))], covers whole image)``."""
+    def _tile_jobs(self, image: np.ndarray, scale: float, max_tiles: int | None = None) -> tuple[list, bool]:
+        """The tiles of ``image`` at ``scale``: ``([(crop, a_back, tile, (sw, sh))], covers whole image)``."""
         h, w = image.shape[:2]
         sw, sh = max(1, int(round(w * scale))), max(1, int(round(h * scale)))
         tiles = tile_grid(sw, sh, int(self.config.tile_size), int(self.config.tile_overlap))
@@ -175,7 +175,7 @@ class EllipseDetector:
             else:  # upscaled: warp just this tile from the input
                 crop = cv2.warpAffine(image, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REPLICATE)
-            jobs.append((k, crop, invert_affine(a), t, (sw, sh)))
+            jobs.append((crop, invert_affine(a), t, (sw, sh)))
         return jobs, whole
 
     def _run_jobs(self, jobs: list, batch_size: int) -> list[dict]:
@@ -184,13 +184,13 @@ class EllipseDetector:
         full tile would cost a full tile."""
         by_shape: dict[tuple[int, int], list[int]] = {}
         for j, job in enumerate(jobs):
-            by_shape.setdefault(tuple(job[1].shape[:2]), []).append(j)
+            by_shape.setdefault(tuple(job[0].shape[:2]), []).append(j)
         batches = [idx[i:i + batch_size] for idx in by_shape.values() for i in range(0, len(idx), batch_size)]
         results: list[dict | None] = [None] * len(jobs)
         for idx in batches:
-            tensors = [image_to_tensor(jobs[j][1]).to(self.device) for j in idx]
+            tensors = [image_to_tensor(jobs[j][0]).to(self.device) for j in idx]
             for j, pred in zip(idx, self.model(tensors)):
-                _, _, back, tile, (sw, sh) = jobs[j]
+                _, back, tile, (sw, sh) = jobs[j]
                 d = _map_back(pred, back, None)
                 x0, y0 = tile[0], tile[1]
                 boxes_scaled = pred["boxes"].detach().float().cpu().numpy().astype(float) + [x0, y0, x0, y0]
@@ -198,9 +198,16 @@ class EllipseDetector:
                 results[j] = d
         return results
 
-    def _merge(self, jobs: list, results: list[dict], k: int) -> dict:
-        mine = [r for job, r in zip(jobs, results) if job[0] == k]
-        return merge_detections(mine, [r["cut"] for r in mine])
+    def _detect_tile_groups(self, groups: list[list], batch_size: int) -> list[dict]:
+        """Run every group's tiles (all groups batched together) and merge each group's detections
+        into one per object (:func:`detector.tiling.merge_detections`); one dict per group."""
+        results = self._run_jobs([job for g in groups for job in g], batch_size)
+        merged, start = [], 0
+        for g in groups:
+            part = results[start:start + len(g)]
+            start += len(g)
+            merged.append(merge_detections(part, [r["cut"] for r in part]))
+        return merged
 
     def _predict_native(self, images: list[np.ndarray], batch_size: int, scale: float | None) -> list[tuple[dict, float]]:
         fruit_px = float(self.config.fruit_px)
@@ -211,16 +218,14 @@ class EllipseDetector:
             pending = list(range(len(images)))
             merged: dict[tuple[int, float], dict] = {}
             for upscale in (False, True):
-                jobs, meta = [], []
+                groups, meta = [], []
                 for k in pending:
                     h, w = images[k].shape[:2]
                     for s in probe_scales(w, h, upscale):
-                        j, whole = self._tile_jobs(k, images[k], s, MAX_PROBE_TILES)
-                        meta.append((k, s, whole, len(jobs), len(jobs) + len(j)))
-                        jobs += j
-                results = self._run_jobs(jobs, batch_size)
-                for k, s, whole, a, b in meta:
-                    d = merge_detections(results[a:b], [r["cut"] for r in results[a:b]])
+                        jobs, whole = self._tile_jobs(images[k], s, MAX_PROBE_TILES)
+                        groups.append(jobs)
+                        meta.append((k, s, whole))
+                for (k, s, whole), d in zip(meta, self._detect_tile_groups(groups, batch_size)):
                     e = d["ellipses"]
                     diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
                     probes[k].append(Probe(s, whole, diam, d["scores"]))
@@ -233,10 +238,7 @@ class EllipseDetector:
                 if not pending:
                     break
         todo = [k for k in range(len(images)) if final[k] is None]
-        jobs = []
-        for k in todo:
-            jobs += self._tile_jobs(k, images[k], scales[k])[0]
-        results = self._run_jobs(jobs, batch_size) if jobs else []
-        for k in todo:
-            final[k] = self._merge(jobs, results, k)
+        groups = [self._tile_jobs(images[k], scales[k])[0] for k in todo]
+        for k, d in zip(todo, self._detect_tile_groups(groups, batch_size)):
+            final[k] = d
         return [(d, s) for d, s in zip(final, scales)]

@@ -34,7 +34,7 @@ import torch
 
 from .augment import (AugmentParams, Sample, apply_affine, compose_affine, hflip_affine, resize_affine,
                       rotation_affine, shift_affine, transform_box_corners)
-from .dataset import EllipseDetectionDataset, image_to_tensor
+from .dataset import EllipseDetectionDataset, image_to_tensor, make_target
 from .photometric import PhotometricParams, jitter_appearance
 
 
@@ -163,8 +163,6 @@ class MixedCropDataset(torch.utils.data.Dataset):
 def make_mixed_target(sample: Sample) -> dict:
     """The model's target of a sample, with ``ellipse_known`` / ``angle_known`` and unknown ellipses
     replaced by the inscribed ellipse of their box (a finite placeholder; the flags mask it out)."""
-    from .dataset import make_target
-
     e = np.asarray(sample.ellipses, float).reshape(-1, 5).copy()
     known = np.isfinite(e).all(axis=1)
     b = np.asarray(sample.boxes, float).reshape(-1, 4)

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torchvision.ops import nms
 
+from quadric_slam.ellipse import ellipse_bbox
+
 #: px: a visible box this close to an inner tile edge counts as cut by it
 EDGE_MARGIN = 1.5
 #: IoU of the ellipses' bounding boxes above which two detections are the same object
@@ -60,15 +62,6 @@ def cut_by_inner_edge(boxes: np.ndarray, tile: tuple[int, int, int, int], width:
     return cut
 
 
-def ellipse_boxes(ellipses: np.ndarray) -> np.ndarray:
-    """Axis-aligned bounding boxes ``[x0, y0, x1, y1]`` of ellipses ``(N, 5)`` (Eq. 4)."""
-    e = np.asarray(ellipses, float).reshape(-1, 5)
-    c, s = np.cos(e[:, 4]), np.sin(e[:, 4])
-    hw = np.sqrt((e[:, 2] * c) ** 2 + (e[:, 3] * s) ** 2)
-    hh = np.sqrt((e[:, 2] * s) ** 2 + (e[:, 3] * c) ** 2)
-    return np.column_stack([e[:, 0] - hw, e[:, 1] - hh, e[:, 0] + hw, e[:, 1] + hh])
-
-
 def _intersection_over_first(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)): area of ``a_i`` inside ``b_j`` over the area of ``a_i`` (boxes xyxy)."""
     lo = np.maximum(a[:, None, :2], b[None, :, :2])
@@ -93,8 +86,8 @@ def merge_detections(per_tile: list[dict], cut: list[np.ndarray], iou: float = M
     sigmas = np.concatenate([np.asarray(d["sigmas"], float).reshape(-1, 5) for d in per_tile]) if has_sigma else None
     flags = np.concatenate([np.zeros(0, bool)] + [np.asarray(c, bool).reshape(-1) for c in cut])
     if len(cat["scores"]) == 0:
-        return {**cat, "sigmas": None if sigmas is None else sigmas}
-    boxes = ellipse_boxes(cat["ellipses"])
+        return {**cat, "sigmas": sigmas}
+    boxes = ellipse_bbox(cat["ellipses"])
     alive = np.ones(len(flags), bool)
     if flags.any() and (~flags).any():
         # a cut piece whose visible part lies mostly inside an uncut detection's ellipse box is that object

@@ -173,8 +173,8 @@ def summarise(settings: list[dict]) -> dict:
            "n_matched": sum(s["report"]["n_matched"] for s in settings),
            "n_localizable_gt": n_loc,
            "recall": (sum(s["n_localizable_matched"] for s in settings) / n_loc) if n_loc else None,
-           "found_of_seen_in_all_views": (sum(s.get("n_all_views_matched", 0) for s in settings)
-                                          / max(1, sum(s.get("n_all_views_gt", 0) for s in settings))),
+           "found_of_seen_in_all_views": (sum(s["n_all_views_matched"] for s in settings)
+                                          / max(1, sum(s["n_all_views_gt"] for s in settings))),
            "n_matched_seen_in_fewer_views": sum(s["n_matched_seen_in_fewer"] for s in settings),
            "false_objects": sum(s["n_false"] for s in settings),
            "false_objects_per_setting": float(np.mean([s["n_false"] for s in settings])),
@@ -213,7 +213,7 @@ def markdown(doc: dict) -> str:
         lines.append(f"| {r['label']} | {_f(m['rotation_error_deg'])} | {_f(m['position_error_cm'], '.2f')} | "
                      f"{_f(m['size_error_percent'])} | {_f(s['elongated_mean']['long_axis_error_deg'])} | "
                      f"{_f(None if s['recall'] is None else 100 * s['recall'])} % | "
-                     f"{_f(100 * s.get('found_of_seen_in_all_views', float('nan')))} % | {s['false_objects']} / "
+                     f"{_f(100 * s['found_of_seen_in_all_views'])} % | {s['false_objects']} / "
                      f"{s['false_objects_per_setting']:.2f} | {s['n_matched']} / {s['n_ground_truth']} | "
                      f"{m['rotation_excluded_spheres']} |")
     for name, (rot, pos, size) in PAPER_3D.items():

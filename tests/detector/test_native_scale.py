@@ -18,7 +18,7 @@ from detector.losses import ellipse_regression_loss, laplace_nll_loss
 from detector.mixed_data import CropParams, MixedCropDataset, make_mixed_target, object_diameters
 from detector.model import build_model
 from detector.scale_choice import Probe, choose_working_scale, probe_scales
-from detector.tiling import cut_by_inner_edge, ellipse_boxes, merge_detections, tile_grid
+from detector.tiling import cut_by_inner_edge, merge_detections, tile_grid
 
 
 # ----------------------------------------------------------------------------- a detector of bright blobs
@@ -121,8 +121,10 @@ def test_tiles_and_whole_image_agree():
     assert np.allclose(a[:, :4], b[:, :4], atol=1e-3)  # discs: theta is arbitrary
 
 
-def test_ellipse_boxes_of_a_rotated_ellipse():
-    b = ellipse_boxes(np.array([[0.0, 0.0, 2.0, 1.0, np.pi / 2]]))
+def test_the_merge_uses_the_ellipses_bounding_boxes():
+    from quadric_slam.ellipse import ellipse_bbox
+
+    b = ellipse_bbox(np.array([[0.0, 0.0, 2.0, 1.0, np.pi / 2]]))
     assert np.allclose(b, [[-1, -2, 1, 2]])
 
 

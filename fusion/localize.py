@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadric_slam.camera import Camera
+from quadric_slam.camera import Camera, undistort_image
 from quadric_slam.errors import InputError, positive_float
 from quadric_slam.scene_io import (
     Detection,
@@ -54,6 +54,7 @@ from quadric_slam.scene_io import (
     load_detections,
     load_ellipsoids,
     load_poses,
+    poses_are_scale_free,
     save_detections,
 )
 
@@ -77,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Locate ellipsoidal objects in 3D from posed images "
                                 "(Ellipse R-CNN detections fused through dual quadrics).")
     p.add_argument("--views", required=True, help="folder holding the images named in the poses file")
-    p.add_argument("--poses", required=True, help="poses.json (native) or a nerfstudio transforms.json")
+    p.add_argument("--poses", required=True, help="poses.json (native), a nerfstudio transforms.json, or a COLMAP "
+                   "sparse model folder (text or binary, e.g. sparse/0); distorted cameras are undistorted first")
     p.add_argument("--detections", help="detections.json to use instead of running the detector")
     p.add_argument("--weights", help="Ellipse R-CNN weights (.safetensors) instead of the shipped ones")
     size = p.add_mutually_exclusive_group()
@@ -88,6 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-thresh", type=score_fraction, default=None,
                    help=f"use detections scoring at least this (default {DEFAULT_SCORE_THRESH} for the detector's own; "
                         "with --detections, all unless given; detections without a score are kept)")
+    units = p.add_mutually_exclusive_group()
+    units.add_argument("--known-distance", nargs=3, metavar=("IMAGE_A", "IMAGE_B", "METRES"),
+                       help="scale-free poses (COLMAP): the distance between the camera centres of two views, "
+                       "in metres; every output is then in metres")
+    units.add_argument("--fruit-diameter", type=positive_float, metavar="METRES",
+                       help="scale-free poses (COLMAP): the median fruit diameter in metres; the poses are scaled "
+                       "so that the localized fruit have it (a size prior, so sizes then carry no information)")
     p.add_argument("--gt", help="gt.json: ground truth; adds the errors to report.md and fruit.csv and writes report.json")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
@@ -105,7 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def read_images(views_dir: Path, cameras: dict[str, Camera], poses_file: str) -> dict[str, np.ndarray]:
-    """Decode every view's image (RGB uint8) and check its size against the poses; InputError otherwise."""
+    """Decode every view's image (RGB uint8), check its size against the poses (InputError otherwise) and
+    undistort it when its camera has lens distortion (the pipeline works on the pinhole image)."""
     import cv2
 
     images = {}
@@ -121,7 +131,7 @@ def read_images(views_dir: Path, cameras: dict[str, Camera], poses_file: str) ->
         if (w, h) != (cam.width, cam.height):
             raise InputError(poses_file, f"views[{i}]", "width/height",
                              f"{name!r} is {w}x{h} pixels, the poses say {cam.width}x{cam.height}")
-        images[name] = np.ascontiguousarray(img[:, :, ::-1])
+        images[name] = undistort_image(np.ascontiguousarray(img[:, :, ::-1]), cam)
     return images
 
 
@@ -186,8 +196,9 @@ def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: b
 # ----------------------------------------------------------------------------- outputs
 
 
-def ellipsoids_document(result, refine_poses: bool) -> dict:
-    """The ellipsoids.json object (DESIGN.md format plus ``unlocalized`` and, with --refine-poses, camera poses)."""
+def ellipsoids_document(result, refine_poses: bool, units: str = "m") -> dict:
+    """The ellipsoids.json object (DESIGN.md format plus ``unlocalized`` and, with --refine-poses, camera poses);
+    ``units`` is ``"m"``, or ``"model"`` for scale-free poses given no scale (lengths in the poses' units)."""
     items = []
     for o in result.objects:
         e = o.ellipsoid
@@ -196,7 +207,7 @@ def ellipsoids_document(result, refine_poses: bool) -> dict:
         if o.covariance is not None:
             item["covariance"] = np.asarray(o.covariance, float)
         items.append(item)
-    doc = {"units": "m", "ellipsoids": items,
+    doc = {"units": units, "ellipsoids": items,
            "unlocalized": [{"detections": [[n, int(k)] for n, k in u.detections], "reason": u.reason} for u in result.unlocalized]}
     if refine_poses:
         doc["camera_to_world"] = {n: np.asarray(m, float) for n, m in result.camera_to_world.items()}
@@ -268,6 +279,24 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
             rec.disconnect()
 
 
+UNITS_WARNING = ("The poses have no metric scale (a COLMAP model): lengths are in the model's units, not metres "
+                 "(give --known-distance or --fruit-diameter).")
+
+
+def _rescale_to_fruit_diameter(result, cameras, diameter_m: float, fuse):
+    """``--fruit-diameter``: scale the cameras so that the median localized fruit of ``result`` is
+    ``diameter_m`` across and fuse again (``fuse(cameras) -> result``) in metres. Returns
+    ``(result, cameras, metric)``; without any fruit the scale stays unknown."""
+    from .metric_scale import fruit_diameter_scale, scale_cameras
+
+    s = fruit_diameter_scale([o.ellipsoid.radii for o in result.objects], diameter_m)
+    if s is None:
+        print(f"{PROG}: warning: --fruit-diameter: no fruit was localized, so the scale stays unknown", file=sys.stderr)
+        return result, cameras, False
+    cameras = scale_cameras(cameras, s)
+    return fuse(cameras), cameras, True
+
+
 def run(args: argparse.Namespace) -> int:
     progress = not args.quiet
     views_dir = Path(args.views)
@@ -278,6 +307,11 @@ def run(args: argparse.Namespace) -> int:
 
     # 1. validate every input before writing anything
     cameras = load_poses(args.poses, views_dir)
+    scale_free = poses_are_scale_free(args.poses)
+    if args.known_distance:
+        from .metric_scale import known_distance_scale, scale_cameras
+
+        cameras = scale_cameras(cameras, known_distance_scale(cameras, *args.known_distance))
     images = read_images(views_dir, cameras, str(args.poses))
     gt_records = load_ellipsoids(args.gt) if args.gt else None
     check_out_dir(out, rrd)
@@ -297,9 +331,18 @@ def run(args: argparse.Namespace) -> int:
     from .pipeline import localize_detections
     from .report import build_report, read_gt_kinds, report_markdown
 
+    def fuse(cams):
+        return localize_detections(cams, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
+                                   refine_poses=args.refine_poses, progress=progress)
+
     t0 = time.perf_counter()
-    result = localize_detections(cameras, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
-                                 refine_poses=args.refine_poses, progress=progress)
+    result = fuse(cameras)
+    metric = not scale_free or bool(args.known_distance)
+    if args.fruit_diameter is not None:
+        result, cameras, metric = _rescale_to_fruit_diameter(result, cameras, args.fruit_diameter, fuse)
+    units_note = "" if metric else UNITS_WARNING
+    if units_note:
+        print(f"{PROG}: warning: {UNITS_WARNING}", file=sys.stderr)
     t_pipeline = time.perf_counter() - t0
     report = None
     if gt_records is not None:
@@ -313,12 +356,12 @@ def run(args: argparse.Namespace) -> int:
 
     out.mkdir(parents=True, exist_ok=True)
     save_detections(out / "detections.json", detections)
-    atomic_write_json(out / "ellipsoids.json", ellipsoids_document(result, args.refine_poses))
+    atomic_write_json(out / "ellipsoids.json", ellipsoids_document(result, args.refine_poses, "m" if metric else "model"))
     from .fruit_table import fruit_csv, fruit_rows, summary_markdown, write_plot
 
     rows = fruit_rows(result.objects, detections, report)
     n_unloc = sum(len(u.detections) for u in result.unlocalized)
-    text = summary_markdown(rows, n_unloc)
+    text = summary_markdown(rows, n_unloc, units_note)
     if report is not None:
         atomic_write_json(out / "report.json", report)
         text += "\n" + report_markdown(report, title="Errors against the ground truth").replace("# ", "## ", 1)

@@ -50,23 +50,35 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
 
 @dataclass
 class Camera:
-    """A pinhole camera: intrinsics ``K`` (3x3, pixels), image size, and pose ``camera_to_world``."""
+    """A pinhole camera: intrinsics ``K`` (3x3, pixels), image size, and pose ``camera_to_world``.
+
+    ``distortion`` (optional) holds the OpenCV lens-distortion coefficients ``(k1, k2, p1, p2[, k3, k4,
+    k5, k6])`` of the *raw* image (a COLMAP OPENCV / RADIAL camera). Everything else here (``P``,
+    ``project``) is the pinhole model of the undistorted image, which :func:`undistort_image` makes
+    with the same ``K``; the pipeline only ever sees undistorted images.
+    """
 
     K: np.ndarray
     width: int
     height: int
     camera_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    distortion: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.K = np.asarray(self.K, float).reshape(3, 3)
         self.camera_to_world = np.asarray(self.camera_to_world, float).reshape(4, 4)
         self.width, self.height = int(self.width), int(self.height)
+        if self.distortion is not None:
+            self.distortion = np.asarray(self.distortion, float).reshape(-1)
+            if self.distortion.size not in (4, 5, 8):
+                raise ValueError(f"distortion must have 4, 5 or 8 OpenCV coefficients, got {self.distortion.size}")
 
     @classmethod
-    def from_opengl(cls, K: np.ndarray, width: int, height: int, camera_to_world_gl: np.ndarray) -> "Camera":
+    def from_opengl(cls, K: np.ndarray, width: int, height: int, camera_to_world_gl: np.ndarray,
+                    distortion: np.ndarray | None = None) -> "Camera":
         """From a nerfstudio / instant-ngp ``transform_matrix`` (OpenGL axes: x right, y up, z back)."""
         c2w = np.asarray(camera_to_world_gl, float).reshape(4, 4) @ OPENGL_TO_OPENCV
-        return cls(K, width, height, c2w)
+        return cls(K, width, height, c2w, distortion)
 
     @property
     def world_to_camera(self) -> np.ndarray:
@@ -95,3 +107,14 @@ class Camera:
         """Pixel coordinates ``(..., 2)`` of world points ``(..., 3)`` (no in-front check)."""
         pc = self.to_camera(points) @ self.K.T
         return pc[..., :2] / pc[..., 2:3]
+
+
+def undistort_image(image: np.ndarray, camera: Camera) -> np.ndarray:
+    """The pinhole image of a raw ``image`` taken through ``camera``'s lens distortion, with the same
+    ``K`` and size (OpenCV ``undistort``, bilinear; pixels that map outside the raw image are black).
+    Returns ``image`` itself when the camera has no distortion."""
+    if camera.distortion is None:
+        return image
+    import cv2
+
+    return cv2.undistort(image, camera.K, camera.distortion, None, camera.K)

@@ -23,8 +23,10 @@ nerfstudio / instant-ngp ``transforms.json`` (recognised by a top-level ``frames
     * Pixel convention: nerfstudio (like COLMAP and instant-ngp) puts pixel centres
       at ``i + 0.5``, our convention (OpenCV) at integers, so
       ``cx_ours = cx_nerfstudio - 0.5`` (same for ``cy``); the writer adds 0.5 back.
-    * Non-zero lens distortion (``k1 k2 k3 k4 p1 p2``) or a non-pinhole
-      ``camera_model`` is refused: the projection model has no distortion.
+    * Lens distortion ``k1 k2 k3 p1 p2`` (nerfstudio's ``OPENCV`` model) is kept as OpenCV
+      coefficients on the camera and the images are undistorted before detection
+      (:func:`quadric_slam.camera.undistort_image`); ``k4`` (fisheye) or a non-pinhole
+      ``camera_model`` is refused.
     * ``file_path`` is resolved against the views folder first, then against the
       folder of the transforms file (nerfstudio's own rule), and the image name is
       the found file's path relative to the views folder (e.g. ``images/f_001.png``
@@ -309,7 +311,8 @@ def _check_unique(name: str, seen: dict[str, int], file: str, entry: str, field:
 
 
 def load_poses(path: str | os.PathLike, views_dir: str | os.PathLike | None = None) -> dict[str, Camera]:
-    """Read ``poses.json`` (native or nerfstudio form) into ``{image name: Camera}`` in file order.
+    """Read ``poses.json`` (native or nerfstudio form) into ``{image name: Camera}`` in file order, or a
+    COLMAP sparse model folder (text or binary; :mod:`quadric_slam.colmap_io`, views sorted by name).
 
     ``views_dir`` is the folder holding the images; when given, every image must exist
     there (and nerfstudio ``file_path`` values are resolved against it, see the module
@@ -317,11 +320,32 @@ def load_poses(path: str | os.PathLike, views_dir: str | os.PathLike | None = No
     re-orthonormalised. Raises :class:`InputError` for any problem.
     """
     file = str(path)
-    data = _read_json_object(path)
     vdir = _check_views_dir(views_dir)
+    colmap_dir = _colmap_model_path(Path(path))
+    if colmap_dir is not None:
+        from .colmap_io import load_colmap_poses
+
+        return load_colmap_poses(colmap_dir, vdir).cameras
+    data = _read_json_object(path)
     if "frames" in data:
         return _load_nerfstudio(data, file, Path(path).parent, vdir)
     return _load_native(data, file, vdir)
+
+
+def poses_are_scale_free(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a COLMAP model (structure from motion: units unknown); poses.json and
+    transforms.json are in metres (DESIGN.md)."""
+    return _colmap_model_path(Path(path)) is not None
+
+
+def _colmap_model_path(path: Path) -> Path | None:
+    """The folder to read as a COLMAP model when ``path`` is one (a folder, or one of its
+    ``cameras``/``images``/``points3D`` ``.txt``/``.bin`` files); None for a JSON poses file."""
+    if path.is_dir():
+        return path
+    if path.is_file() and path.stem in ("cameras", "images", "points3D", "rigs", "frames") and path.suffix in (".txt", ".bin"):
+        return path.parent
+    return None
 
 
 def _named_views(views: list, file: str):
@@ -360,7 +384,7 @@ def _load_native(data: dict, file: str, vdir: Path | None) -> dict[str, Camera]:
     return cameras
 
 
-def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tuple[np.ndarray, int, int]:
+def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tuple[np.ndarray, int, int, np.ndarray | None]:
     def get(key: str) -> tuple[Any, str | None]:
         if key in frame:
             return frame[key], entry
@@ -371,10 +395,14 @@ def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tup
     model, model_entry = get("camera_model")
     if model is not None and (not isinstance(model, str) or model.upper() not in _PINHOLE_MODELS):
         raise InputError(file, model_entry, "camera_model", f"{model!r} is not a pinhole model (supported: {', '.join(_PINHOLE_MODELS)})")
+    coeffs = {}
     for key in _DISTORTION_KEYS:
         value, where = get(key)
-        if value is not None and _number(value, file, where, key) != 0.0:
-            raise InputError(file, where, key, "lens distortion is not supported; undistort the images and set it to 0")
+        coeffs[key] = 0.0 if value is None else _number(value, file, where, key)
+        if key == "k4" and coeffs[key] != 0.0:
+            raise InputError(file, where, key, "k4 (a fisheye or rational lens) is not supported; undistort the images and set it to 0")
+    # OpenCV order (k1, k2, p1, p2, k3); localize undistorts the images with it before detection
+    dist = np.array([coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"], coeffs["k3"]])
     sizes = []
     for key in ("w", "h"):
         value, where = get(key)
@@ -404,7 +432,7 @@ def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tup
         c = 0.5 * size if value is None else _number(value, file, where, key)
         centre.append(c - NERFSTUDIO_PIXEL_OFFSET)
     k = np.array([[focals[0], 0.0, centre[0]], [0.0, focals[1], centre[1]], [0.0, 0.0, 1.0]])
-    return k, w, h
+    return k, w, h, (dist if np.any(dist) else None)
 
 
 def _resolve_nerfstudio_path(value: Any, file: str, entry: str, poses_dir: Path, vdir: Path | None) -> str:
@@ -448,12 +476,12 @@ def _load_nerfstudio(data: dict, file: str, poses_dir: Path, vdir: Path | None) 
         name = _resolve_nerfstudio_path(_require(frame, "file_path", file, entry), file, entry, poses_dir, vdir)
         _check_unique(name, seen, file, entry, "file_path", "frames")
         seen[name] = i
-        k, w, h = _nerfstudio_intrinsics(frame, data, file, entry)
+        k, w, h, dist = _nerfstudio_intrinsics(frame, data, file, entry)
         matrix = _require(frame, "transform_matrix", file, entry)
         if isinstance(matrix, list) and len(matrix) == 3:  # a 3x4 [R | t] (some instant-ngp exports)
             matrix = matrix + [[0.0, 0.0, 0.0, 1.0]]
         c2w_gl = _rigid(matrix, file, entry, "transform_matrix")
-        cameras[name] = Camera.from_opengl(k, w, h, c2w_gl)
+        cameras[name] = Camera.from_opengl(k, w, h, c2w_gl, distortion=dist)
     return cameras
 
 

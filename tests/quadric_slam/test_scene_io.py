@@ -237,7 +237,8 @@ NS_CASES = [
     (lambda d: d["frames"][2].__setitem__("w", 0), "frames[2]", "w", "positive"),
     (lambda d: d.pop("h"), "frames[0]", "h", "missing"),
     (lambda d: d.pop("fl_x"), "frames[0]", "fl_x", "missing"),
-    (lambda d: d.__setitem__("k1", 0.01), None, "k1", "distortion"),
+    (lambda d: d.__setitem__("k4", 0.01), None, "k4", "fisheye"),
+    (lambda d: d.__setitem__("k1", "big"), None, "k1", "number"),
     (lambda d: d.__setitem__("camera_model", "OPENCV_FISHEYE"), None, "camera_model", "pinhole"),
     (lambda d: d.update(camera_angle_x=4.0) or d.pop("fl_x"), None, "camera_angle_x", "(0, pi)"),
     (lambda d: d.__setitem__("frames", {}), None, "frames", "array"),
@@ -250,6 +251,19 @@ def test_nerfstudio_validation_names_file_entry_field(tmp_path, mutate, entry, f
     data = json.loads((tmp_path / "transforms.json").read_text())
     mutate(data)
     raises_input_error(write(tmp_path / "transforms.json", data), entry=entry, field=field, contains=words)
+
+
+def test_nerfstudio_distortion_is_kept_for_undistortion(tmp_path):
+    save_nerfstudio_transforms(tmp_path / "transforms.json", make_cameras())
+    data = json.loads((tmp_path / "transforms.json").read_text())
+    data.update(camera_model="OPENCV", k1=-0.1, k2=0.02, p1=0.001)
+    data["frames"][1]["k3"] = 0.003
+    cams = list(load_poses(write(tmp_path / "transforms.json", data)).values())
+    np.testing.assert_allclose(cams[0].distortion, [-0.1, 0.02, 0.001, 0.0, 0.0])
+    np.testing.assert_allclose(cams[1].distortion, [-0.1, 0.02, 0.001, 0.0, 0.003])
+    data.update(k1=0.0, k2=0.0, p1=0.0)
+    data["frames"][1]["k3"] = 0.0
+    assert all(c.distortion is None for c in load_poses(write(tmp_path / "transforms.json", data)).values())
 
 
 def test_nerfstudio_missing_image_file(tmp_path):

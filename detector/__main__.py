@@ -17,15 +17,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from quadric_slam.errors import InputError, positive_float
+from quadric_slam.errors import InputError, check_output_file, positive_float, report_internal_error
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+PROG = "python -m detector"
 
 
 def _detect(args: argparse.Namespace) -> int:
     from quadric_slam.scene_io import Detection, save_detections
 
-    from .dataset import read_image_rgb
+    from .image_io import read_image_rgb
     from .inference import EllipseDetector
 
     folder = Path(args.images)
@@ -55,7 +56,8 @@ def _detect(args: argparse.Namespace) -> int:
 def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None,
                         scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
     """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``, ``sigma``)."""
-    from .dataset import read_ellipse_coco, read_image_rgb
+    from .dataset import read_ellipse_coco
+    from .image_io import read_image_rgb
 
     records = read_ellipse_coco(annotations, require_ellipse=False)
     results: list[dict] = []
@@ -141,10 +143,17 @@ def main(argv: list[str] | None = None) -> int:
             paths = export_weights(args.weights, args.out, args.fp16)
             print(f"wrote {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB) and {paths[1]}")
             return 0
+        if args.command in ("detect", "evaluate"):
+            check_output_file(args.out, "--out")
         return _detect(args) if args.command == "detect" else _evaluate(args)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
+        return report_internal_error(PROG, exc)
 
 
 if __name__ == "__main__":

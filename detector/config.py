@@ -5,7 +5,7 @@ always travels with the exact model that produced it.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 
 def _reject_unknown_fields(cls, d: dict, what: str) -> None:
@@ -13,6 +13,37 @@ def _reject_unknown_fields(cls, d: dict, what: str) -> None:
     unknown = set(d) - {f.name for f in fields(cls)}
     if unknown:
         raise ValueError(f"unknown {what} config fields: {sorted(unknown)}")
+
+
+def _check_field_types(cls, d: dict, what: str) -> None:
+    """``ValueError`` naming the first field of ``d`` whose JSON value has not the type of the field's default:
+    bool for bool, an integer for int, a number for float, a string for str, a list of numbers (or of lists of
+    numbers) for tuple fields. Run before the dataclass is built, so a bad config is an input error."""
+
+    def is_num(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) != float("inf")
+
+    for f in fields(cls):
+        if f.name not in d or f.default is MISSING:
+            continue
+        v, default = d[f.name], f.default
+        if isinstance(default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(default, int):
+            ok = isinstance(v, int) and not isinstance(v, bool) and abs(v) < 2**31
+        elif isinstance(default, float):
+            ok = is_num(v)
+        elif isinstance(default, str):
+            ok = isinstance(v, str)
+        elif isinstance(default, tuple):
+            ok = isinstance(v, (list, tuple)) and all(
+                is_num(x) or (isinstance(x, (list, tuple)) and x and all(is_num(y) for y in x)) for x in v)
+        else:
+            ok = True
+        if not ok:
+            kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+                    tuple: "a list of numbers"}[type(default) if type(default) in (bool, int, float, str) else tuple]
+            raise ValueError(f"{what} config field {f.name!r} must be {kind}, got {str(v)[:40]!r}")
 
 
 FEATURE_REGIONS = ("extended_square", "resized_box")
@@ -97,6 +128,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         _reject_unknown_fields(cls, d, "model")
+        _check_field_types(cls, d, "model")
         kw = dict(d)
         if "anchor_sizes" in kw:
             kw["anchor_sizes"] = tuple(tuple(x) for x in kw["anchor_sizes"])
@@ -156,6 +188,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         _reject_unknown_fields(cls, d, "training")
+        _check_field_types(cls, d, "training")
         kw = dict(d)
         kw["model"] = ModelConfig.from_dict(kw.get("model", {}))
         for k in ("lr_steps", "scale_jitter", "mix_weights"):

@@ -27,14 +27,15 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.errors import GeometryError, InputError
+from quadric_slam.json_fields import number as json_number
 
 from .augment import AugmentParams, Sample, augment_sample
+from .image_io import read_image_rgb
 
 
 #: ellipses with (a - b) <= CIRCLE_RTOL * a are circles: their angle is undefined (ACFR apples)
@@ -91,16 +92,10 @@ class ImageRecord:
         return np.moveaxis(mask_utils.decode(rles), -1, 0).astype(bool)  # (H, W, N) -> (N, H, W)
 
 
-def _number(value, file: str, entry: str, fld: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(file, entry, fld, f"expected a finite number, got {value!r}")
-    return float(value)
-
-
 def _numbers(value, n: int, file: str, entry: str, fld: str) -> list[float]:
     if not isinstance(value, (list, tuple)) or len(value) != n:
         raise InputError(file, entry, fld, f"expected a list of {n} numbers, got {value!r}")
-    return [_number(v, file, entry, f"{fld}[{i}]") for i, v in enumerate(value)]
+    return [json_number(v, file, entry, f"{fld}[{i}]") for i, v in enumerate(value)]
 
 
 def _check_segmentation(seg, file: str, entry: str, width: int, height: int):
@@ -191,7 +186,7 @@ def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True,
                 raise InputError(file, entry, "ellipse", str(exc)) from None
         else:
             ell = np.full(5, np.nan)
-        vis = _number(ann["visibility"], file, entry, "visibility") if "visibility" in ann else math.nan
+        vis = json_number(ann["visibility"], file, entry, "visibility") if "visibility" in ann else math.nan
         if not math.isnan(vis) and not 0.0 <= vis <= 1.0:
             raise InputError(file, entry, "visibility", f"expected a fraction in [0, 1], got {vis}")
         seg = _check_segmentation(ann.get("segmentation"), file, entry, rec.width, rec.height)
@@ -204,14 +199,6 @@ def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True,
             rec.segmentations = [a[3] for a in anns]
             rec.annotation_ids = [a[4] for a in anns]
     return records
-
-
-def read_image_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as ``(H, W, 3)`` uint8 RGB; :class:`InputError` when unreadable."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(str(path), None, None, "cannot read the image (missing, or not an image)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def image_to_tensor(image: np.ndarray) -> torch.Tensor:

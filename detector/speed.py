@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .dataset import read_image_rgb
+from .image_io import read_image_rgb
 from .inference import EllipseDetector
 from .tiling import tile_grid
 

@@ -29,6 +29,8 @@ import numpy as np
 from quadric_slam.detection_metrics import ImageDetections, Similarity, detection_metrics, threshold_range
 from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.errors import InputError
+from quadric_slam.json_fields import json_id
+from quadric_slam.json_fields import number as json_number
 
 #: The paper's settings: (IoU range, AP^Theta angle range, MR^Theta angle range, default IoU).
 #: SOE (Table SOE caption): AP*, MR* over 0.75:0.95; AP^Theta 10:2 step 2 deg,
@@ -71,30 +73,14 @@ class Predictions:
 # --------------------------------------------------------------------------- validation helpers
 
 
-def _number(value, file, entry, name, *, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(file, entry, name, f"must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise InputError(file, entry, name, f"must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise InputError(file, entry, name, f"must be > 0, got {value!r}")
-    return float(value)
-
-
 def _ellipse(value, file, entry):
     if not isinstance(value, (list, tuple)) or len(value) != 5:
         raise InputError(file, entry, "ellipse", "must be [cx, cy, a, b, theta]")
-    cx, cy, a, b, th = (_number(v, file, entry, f"ellipse[{k}]") for k, v in enumerate(value))
+    cx, cy, a, b, th = (json_number(v, file, entry, f"ellipse[{k}]") for k, v in enumerate(value))
     for k, v in ((2, a), (3, b)):
         if v <= 0:
             raise InputError(file, entry, f"ellipse[{k}]", f"semi-axis must be > 0, got {v!r}")
     return [cx, cy, a, b, th]
-
-
-def _image_id(value, file, entry, name="image_id"):
-    if isinstance(value, bool) or not isinstance(value, (int, str)):
-        raise InputError(file, entry, name, f"must be an integer or string id, got {value!r}")
-    return value
 
 
 def _read_json(path: str | os.PathLike):
@@ -106,6 +92,10 @@ def _read_json(path: str | os.PathLike):
         raise InputError(path, None, None, "no such file") from None
     except json.JSONDecodeError as e:
         raise InputError(path, None, None, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError as e:
+        raise InputError(path, None, None, f"not UTF-8 text (byte {e.start}), so not a JSON file") from None
+    except (ValueError, RecursionError) as e:  # an integer past Python's 4300-digit limit, nesting too deep
+        raise InputError(path, None, None, f"not valid JSON ({str(e).splitlines()[0][:100]})") from None
     except OSError as e:
         raise InputError(path, None, None, f"cannot read ({e.strerror})") from None
 
@@ -132,7 +122,7 @@ def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
         entry = f"images[{i}]"
         if not isinstance(im, dict) or "id" not in im:
             raise InputError(source, entry, "id", "missing")
-        iid = _image_id(im["id"], source, entry, "id")
+        iid = json_id(im["id"], source, entry, "id")
         if iid in seen_ids:
             raise InputError(source, entry, "id", f"duplicate image id {iid!r}")
         ids.append(iid)
@@ -142,15 +132,15 @@ def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
                 raise InputError(source, entry, "file_name", "must be a string")
             names[iid] = im["file_name"]
         if "width" in im or "height" in im:
-            w = _number(im.get("width"), source, entry, "width", positive=True)
-            h = _number(im.get("height"), source, entry, "height", positive=True)
+            w = json_number(im.get("width"), source, entry, "width", positive=True)
+            h = json_number(im.get("height"), source, entry, "height", positive=True)
             sizes[iid] = (int(w), int(h))
     cats = data.get("categories", [])
     cat_ids = []
     if isinstance(cats, list):
         for i, c in enumerate(cats):
             if isinstance(c, dict) and "id" in c:
-                cat_ids.append(_image_id(c["id"], source, f"categories[{i}]", "id"))
+                cat_ids.append(json_id(c["id"], source, f"categories[{i}]", "id"))
     known = set(ids)
     per_e = {iid: [] for iid in ids}
     per_c = {iid: [] for iid in ids}
@@ -161,7 +151,7 @@ def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
             raise InputError(source, entry, None, "must be an object")
         if "image_id" not in ann:
             raise InputError(source, entry, "image_id", "missing")
-        iid = _image_id(ann["image_id"], source, entry)
+        iid = json_id(ann["image_id"], source, entry, "image_id")
         if iid not in known:
             raise InputError(source, entry, "image_id", f"unknown image id {iid!r}")
         if "ellipse" not in ann:
@@ -170,6 +160,7 @@ def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
         cat = ann.get("category_id", cat_ids[0] if len(cat_ids) == 1 else None)
         if cat is None:
             raise InputError(source, entry, "category_id", "missing (the set has several or no categories)")
+        cat = json_id(cat, source, entry, "category_id")
         if cat not in cat_ids:
             cat_ids.append(cat)
         per_c[iid].append(cat)
@@ -197,7 +188,7 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruthSet:
 
 def _category_index(gt: GroundTruthSet, pred: dict, source: str, entry: str) -> int:
     if "category_id" in pred:
-        cat = pred["category_id"]
+        cat = json_id(pred["category_id"], source, entry, "category_id")
         if cat not in gt.category_ids:
             raise InputError(source, entry, "category_id", f"unknown category {cat!r}")
         return gt.category_ids.index(cat)
@@ -226,10 +217,10 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
             for name in ("image_id", "ellipse", "score"):
                 if name not in p:
                     raise InputError(source, entry, name, "missing")
-            iid = _image_id(p["image_id"], source, entry)
+            iid = json_id(p["image_id"], source, entry, "image_id")
             if iid not in known:
                 raise InputError(source, entry, "image_id", f"unknown image id {iid!r} (not in {gt.source})")
-            rows.append((iid, _ellipse(p["ellipse"], source, entry), _number(p["score"], source, entry, "score"),
+            rows.append((iid, _ellipse(p["ellipse"], source, entry), json_number(p["score"], source, entry, "score"),
                          _category_index(gt, p, source, entry)))
     elif isinstance(data, dict) and isinstance(data.get("views"), list):
         exact, base = _image_by_name(gt)
@@ -258,7 +249,7 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
                     raise InputError(source, entry, None, "must be an object")
                 if "ellipse" not in d:
                     raise InputError(source, entry, "ellipse", "missing")
-                score = _number(d["score"], source, entry, "score") if "score" in d else 1.0
+                score = json_number(d["score"], source, entry, "score") if "score" in d else 1.0
                 rows.append((iid, _ellipse(d["ellipse"], source, entry), score, _category_index(gt, d, source, entry)))
     else:
         raise InputError(source, None, None,

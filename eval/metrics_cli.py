@@ -21,17 +21,20 @@ import sys
 import time
 from pathlib import Path
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, check_output_file, report_internal_error
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .metrics import PRESETS, compute_metrics, load_ground_truth, load_predictions, metrics_markdown
 
+PROG = "python -m eval metrics"
 DEFAULTS = {"iou_range": (0.75, 0.95, 0.05), "angle_range_deg": (10, 2, 2),
             "mr_angle_range_deg": None, "default_iou": None}
 
 
-def parse_range(text: str, default_step: float, option: str) -> tuple[float, float, float]:
-    """``"0.75:0.95"`` or ``"0.75:0.95:0.05"`` -> ``(start, stop, step)``; a single value -> one threshold."""
+def parse_range(text: str, default_step: float, option: str, bounds: tuple[float, float] = (0.0, 1.0)
+                ) -> tuple[float, float, float]:
+    """``"0.75:0.95"`` or ``"0.75:0.95:0.05"`` -> ``(start, stop, step)``; a single value -> one threshold.
+    Every threshold must lie in ``(bounds[0], bounds[1]]`` (IoU in (0, 1], angles in (0, 180] degrees)."""
     parts = text.split(":")
     try:
         values = [float(p) for p in parts]
@@ -41,6 +44,10 @@ def parse_range(text: str, default_step: float, option: str) -> tuple[float, flo
         return (values[0], values[0], 0.0)
     if len(values) not in (2, 3) or not all(map(lambda v: v == v and abs(v) != float("inf"), values)):
         raise InputError("command line", option, None, f"{text!r} is not start:stop[:step]")
+    lo, hi = bounds
+    for v in values[:2]:
+        if not lo < v <= hi:
+            raise InputError("command line", option, None, f"{text!r}: thresholds must be in ({lo:g}, {hi:g}], got {v:g}")
     step = values[2] if len(values) == 3 else default_step
     if step == 0 and values[0] != values[1]:
         raise InputError("command line", option, None, "step must be non-zero")
@@ -53,7 +60,7 @@ def parse_range(text: str, default_step: float, option: str) -> tuple[float, flo
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m eval metrics", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--gt", required=True, help="COCO+ellipse set (SET.json)")
     p.add_argument("--pred", required=True, help="predictions: COCO results with 'ellipse', or detections.json")
     p.add_argument("--preset", choices=sorted(PRESETS), help="the paper's ranges for SOE or SOF/ROF")
@@ -68,6 +75,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
+        return report_internal_error(PROG, exc)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         settings = dict(PRESETS[args.preset]) if args.preset else dict(DEFAULTS)
@@ -75,9 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.iou:
             settings["iou_range"] = parse_range(args.iou, 0.05, "--iou")
         if args.angles:
-            settings["angle_range_deg"] = parse_range(args.angles, angle_step, "--angles")
+            settings["angle_range_deg"] = parse_range(args.angles, angle_step, "--angles", (0.0, 180.0))
         if args.mr_angles:
-            settings["mr_angle_range_deg"] = parse_range(args.mr_angles, angle_step, "--mr-angles")
+            settings["mr_angle_range_deg"] = parse_range(args.mr_angles, angle_step, "--mr-angles", (0.0, 180.0))
         elif args.angles:
             settings["mr_angle_range_deg"] = None
         if args.default_iou is not None:
@@ -88,6 +105,10 @@ def main(argv: list[str] | None = None) -> int:
             settings["default_iou"] = None
         if args.max_dets < 1:
             raise InputError("command line", "--max-dets", None, "must be >= 1")
+        md_path = args.md or (str(Path(args.out).with_suffix(".md")) if args.out else None)
+        for option, path in (("--out", args.out), ("--md", md_path)):
+            if path:
+                check_output_file(path, option)
         gt = load_ground_truth(args.gt)
         preds = load_predictions(args.pred, gt)
         start = time.perf_counter()
@@ -100,7 +121,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(json.dumps(metrics, indent=2))
     print(f"evaluated {len(gt.image_ids)} images in {elapsed:.2f} s", file=sys.stderr)
-    md_path = args.md or (str(Path(args.out).with_suffix(".md")) if args.out else None)
     try:
         if args.out:
             atomic_write_json(args.out, metrics)

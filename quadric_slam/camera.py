@@ -54,8 +54,9 @@ class Camera:
 
     ``distortion`` (optional) holds the OpenCV lens-distortion coefficients ``(k1, k2, p1, p2[, k3, k4,
     k5, k6])`` of the *raw* image (a COLMAP OPENCV / RADIAL camera). Everything else here (``P``,
-    ``project``) is the pinhole model of the undistorted image, which :func:`undistort_image` makes
-    with the same ``K``; the pipeline only ever sees undistorted images.
+    ``project``) is the pinhole model of the undistorted image, which
+    ``detector.image_io.undistort_image`` makes with the same ``K``; the pipeline only ever sees
+    undistorted images.
     """
 
     K: np.ndarray
@@ -108,13 +109,3 @@ class Camera:
         pc = self.to_camera(points) @ self.K.T
         return pc[..., :2] / pc[..., 2:3]
 
-
-def undistort_image(image: np.ndarray, camera: Camera) -> np.ndarray:
-    """The pinhole image of a raw ``image`` taken through ``camera``'s lens distortion, with the same
-    ``K`` and size (OpenCV ``undistort``, bilinear; pixels that map outside the raw image are black).
-    Returns ``image`` itself when the camera has no distortion."""
-    if camera.distortion is None:
-        return image
-    import cv2
-
-    return cv2.undistort(image, camera.K, camera.distortion, None, camera.K)

@@ -35,7 +35,8 @@ radians except where a name ends in ``_deg``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -359,6 +360,7 @@ class DetectionEvaluator:
         self.iou_floor = float(iou_floor)
         self.similarities = {"ellipse": lambda im: ellipse_similarity(im, self.iou_floor),
                              "box": ellipse_box_similarity}
+        self._builtin = {"ellipse", "box"} - set(similarities or {})  # these see only the kept predictions
         self.similarities.update(similarities or {})
         self._prepared = [self._prepare(im) for im in self.images]
         self._kept: list[np.ndarray] = []
@@ -389,7 +391,13 @@ class DetectionEvaluator:
             d, g = len(np.asarray(im.pred_scores).reshape(-1)), len(p.gt_ignore)
             if len(order) == 0 or g == 0:
                 p.similarity[name] = np.zeros((len(order), g))
-            else:
+            elif name in self._builtin:  # only the max_dets kept: 5,000 duplicates cost what 100 do
+                kept = replace(im, pred_ellipses=np.asarray(im.pred_ellipses, float).reshape(-1, 5)[order],
+                                           pred_scores=np.asarray(im.pred_scores, float).reshape(-1)[order],
+                                           pred_categories=None if im.pred_categories is None
+                                           else np.asarray(im.pred_categories).reshape(-1)[order])
+                p.similarity[name] = np.asarray(self.similarities[name](kept), float).reshape(len(order), g)
+            else:  # a caller's similarity may index its own per-prediction data: give it the whole image
                 full = np.asarray(self.similarities[name](im), float)
                 if full.shape != (d, g):
                     raise ValueError(f"similarity {name!r} returned shape {full.shape}, expected {(d, g)}")

@@ -35,3 +35,54 @@ def positive_float(text: str) -> float:
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
     return value
+
+
+#: set this environment variable to 1 to see the traceback of an internal error
+DEBUG_ENV = "ELLIPSE_RCNN_DEBUG"
+
+
+def report_internal_error(prog: str, exc: BaseException) -> int:
+    """Print one line for a fault of our own (not the user's), with the traceback only when
+    ``ELLIPSE_RCNN_DEBUG=1``; returns exit status 1."""
+    import os
+    import sys
+    import traceback
+
+    first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+    print(f"{prog}: internal error: {type(exc).__name__}{': ' + first if first else ''} "
+          f"(please report it; {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
+    if os.environ.get(DEBUG_ENV) == "1":
+        traceback.print_exception(exc)
+    return 1
+
+
+def check_output_file(path: str, flag: str) -> None:
+    """InputError unless ``path`` can be written as a file: not a folder, its folder exists (or can be
+    made below an existing writable folder) and is writable. Run before any work starts."""
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(str(p), None, None, f"{flag} names a folder, not a file")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise InputError(str(p), None, None, f"{flag}: the file exists and is not writable")
+    check_output_dir(p.parent, flag)
+
+
+def check_output_dir(path, flag: str) -> None:
+    """InputError unless folder ``path`` exists and is writable, or can be created: its nearest existing
+    ancestor is a writable folder (not a file)."""
+    import os
+    from pathlib import Path
+
+    p = Path(os.path.abspath(path))
+    if p.exists() and not p.is_dir():
+        raise InputError(str(path), None, None, f"{flag}: exists and is not a folder")
+    q = p
+    while not q.exists():
+        q = q.parent
+    if not q.is_dir():
+        raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is a file, so the folder cannot be made")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is not writable")

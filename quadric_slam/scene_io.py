@@ -51,6 +51,11 @@ from .camera import OPENGL_TO_OPENCV, Camera, is_rotation
 from .ellipse import normalize_ellipses
 from .ellipsoid import Ellipsoid
 from .errors import InputError
+from .json_fields import MAX_ABS_NUMBER, MAX_ID  # noqa: F401  (re-exported: the limits of every reader)
+from .json_fields import integer as _integer
+from .json_fields import is_number as _is_number
+from .json_fields import number as _number
+from .json_fields import short_repr as _short
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| accepted in files; re-orthonormalised on read
 LAST_ROW_TOLERANCE = 1e-9
@@ -169,6 +174,8 @@ def _read_json_object(path: str | os.PathLike) -> dict:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(file, None, None, f"invalid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer past Python's 4300-digit limit, or nesting too deep
+        raise InputError(file, None, None, f"invalid JSON: {str(exc).splitlines()[0][:120]}") from None
     if not isinstance(data, dict):
         raise InputError(file, None, None, f"the top level must be a JSON object, got {type(data).__name__}")
     return data
@@ -178,18 +185,6 @@ def _require(obj: dict, key: str, file: str, entry: str | None) -> Any:
     if key not in obj:
         raise InputError(file, entry, key, "missing")
     return obj[key]
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _number(value: Any, file: str, entry: str | None, field: str) -> float:
-    if not _is_number(value):
-        raise InputError(file, entry, field, f"must be a number, got {json.dumps(value)[:40]}")
-    if not math.isfinite(value):
-        raise InputError(file, entry, field, f"must be finite, got {value}")
-    return float(value)
 
 
 def _positive(value: Any, file: str, entry: str | None, field: str) -> float:
@@ -206,19 +201,15 @@ def _positive_int(value: Any, file: str, entry: str | None, field: str) -> int:
     return int(x)
 
 
-def _integer(value: Any, file: str, entry: str | None, field: str) -> int:
-    if not _is_number(value) or not math.isfinite(value) or value != int(value):
-        raise InputError(file, entry, field, f"must be an integer, got {json.dumps(value)[:40]}")
-    return int(value)
-
-
 def _array(value: Any, shape: tuple[int, ...], file: str, entry: str | None, field: str) -> np.ndarray:
     """A finite float array of exactly ``shape`` from nested JSON lists (bools and strings refused)."""
 
     def check(v: Any, dims: tuple[int, ...]) -> None:
         if not dims:
             if not _is_number(v):
-                raise InputError(file, entry, field, f"must hold numbers, found {json.dumps(v)[:40]}")
+                raise InputError(file, entry, field, f"must hold numbers, found {_short(v)}")
+            if isinstance(v, int) or math.isfinite(v):  # NaN / inf get "must hold finite numbers" below
+                _number(v, file, entry, field)  # the range check
             return
         if not isinstance(v, list) or len(v) != dims[0]:
             raise InputError(file, entry, field, f"must be an array of shape {list(shape)}")

@@ -115,7 +115,7 @@ def test_unreadable_image_and_size_mismatch(tiny, tmp_path):
     data["images"] = data["images"][:1]
     data["annotations"] = [a for a in data["annotations"] if a["image_id"] == 1]
     ds = EllipseDetectionDataset(_write(tmp_path, data), 128)
-    with pytest.raises(InputError, match="cannot read the image"):
+    with pytest.raises(InputError, match="cannot be decoded as an image"):
         ds[0]
     import shutil
 

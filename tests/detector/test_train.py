@@ -12,7 +12,8 @@ from detector.__main__ import main as detector_main
 from detector.config import ModelConfig, TrainConfig
 from detector.inference import EllipseDetector
 from detector.train import BatchPlan, WarmupStepLR, load_checkpoint, train
-from detector.dataset import read_ellipse_coco, read_image_rgb
+from detector.dataset import read_ellipse_coco
+from detector.image_io import read_image_rgb
 from detector.weights_io import load_weights
 from quadric_slam.errors import InputError
 from quadric_slam.iou import ellipse_iou_matrix

@@ -50,9 +50,9 @@ def test_preset_and_ranges(files, capsys):
 
 def test_parse_range():
     assert parse_range("0.75:0.95", 0.05, "--iou") == (0.75, 0.95, 0.05)
-    assert parse_range("45:5:10", 2, "--angles") == (45, 5, 10)
+    assert parse_range("45:5:10", 2, "--angles", (0, 180)) == (45, 5, 10)
     assert parse_range("0.5", 0.05, "--iou") == (0.5, 0.5, 0.0)
-    for bad in ("a:b", "0.75:0.95:0.03", "1:2:3:4", "0.1:0.2:0"):
+    for bad in ("a:b", "0.75:0.95:0.03", "1:2:3:4", "0.1:0.2:0", "0.5:1.5", "0:0.5", "45:5:10"):
         with pytest.raises(InputError, match="--iou"):
             parse_range(bad, 0.05, "--iou")
 

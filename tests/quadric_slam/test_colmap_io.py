@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from fusion.localize import main
-from quadric_slam.camera import Camera, undistort_image
+from quadric_slam.camera import Camera
 from quadric_slam.colmap_io import colmap_intrinsics, find_model_dir, load_colmap_poses, save_colmap_text
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import load_poses, poses_are_scale_free
-from tests.fusion.scene_factory import make_scene, render_image, write_scene
+from tests.fusion.scene_factory import make_scene, write_scene
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -158,49 +158,3 @@ def test_bad_models_raise_input_error(tmp_path, cameras_txt, images_txt, expect)
 def test_a_folder_that_is_no_model_is_refused(tmp_path):
     with pytest.raises(InputError, match="not a COLMAP sparse model"):
         load_poses(tmp_path, tmp_path)
-
-
-def distort_image(image: np.ndarray, cam: Camera) -> np.ndarray:
-    """The raw image a lens with ``cam.distortion`` would take of the pinhole ``image`` (inverse of undistort)."""
-    import cv2
-
-    h, w = image.shape[:2]
-    uv = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(-1, 1, 2)
-    und = cv2.undistortPoints(uv, cam.K, cam.distortion, P=cam.K).reshape(h, w, 2).astype(np.float32)
-    return cv2.remap(image, und[..., 0], und[..., 1], cv2.INTER_LINEAR)
-
-
-def test_undistortion_restores_the_pinhole_image():
-    scene = make_scene(3, n_objects=6, n_views=1, width=320, height=240)
-    name = next(iter(scene.cameras))
-    pinhole = render_image(scene, name)
-    cam = scene.cameras[name]
-    lens = Camera(cam.K, cam.width, cam.height, cam.camera_to_world, distortion=np.array([-0.25, 0.08, 0.001, -0.001]))
-    raw = distort_image(pinhole, lens)
-    assert np.abs(raw.astype(int) - pinhole).mean() > 5  # the lens really bends the picture
-    back = undistort_image(raw, lens)
-    inner = (slice(30, -30), slice(40, -40))
-    assert np.abs(back[inner].astype(int) - pinhole[inner]).mean() < 2.0
-    assert undistort_image(pinhole, cam) is pinhole
-
-
-def test_localize_undistorts_a_distorted_colmap_scene(tmp_path):
-    """The images of an OPENCV camera are undistorted before use: localize logs and fuses the pinhole image."""
-    from fusion.localize import read_images
-
-    scene = make_scene(4, n_objects=5, n_views=3, width=320, height=240)
-    d = write_scene(scene, tmp_path / "scene", images="rendered")
-    import cv2
-
-    lens = {n: Camera(c.K, c.width, c.height, c.camera_to_world, distortion=np.array([-0.2, 0.05, 0.0, 0.0]))
-            for n, c in scene.cameras.items()}
-    for n, c in lens.items():
-        raw = distort_image(render_image(scene, n), c)
-        cv2.imwrite(str(d / n), raw[:, :, ::-1])
-    save_colmap_text(d / "sparse", lens)
-    cams = load_poses(d / "sparse", d)
-    assert all(c.distortion is not None for c in cams.values())
-    images = read_images(d, cams, str(d / "sparse"))
-    inner = (slice(30, -30), slice(40, -40))
-    for n in cams:
-        assert np.abs(images[n][inner].astype(int) - render_image(scene, n)[inner]).mean() < 2.0

@@ -28,6 +28,7 @@ def _detect(args: argparse.Namespace) -> int:
 
     from .image_io import read_image_rgb
     from .inference import EllipseDetector
+    from .records import prediction_to_detections
 
     folder = Path(args.images)
     if not folder.is_dir():
@@ -42,11 +43,7 @@ def _detect(args: argparse.Namespace) -> int:
         preds = det.predict([read_image_rgb(p) for p in chunk], batch_size=args.batch_size,
                             score_thresh=args.score_thresh, scale=args.scale, fruit_px=args.fruit_px)
         for p, pred in zip(chunk, preds):
-            sig = pred["sigmas"]
-            out[p.name] = [Detection(ellipse=pred["ellipses"][k], score=float(pred["scores"][k]),
-                                     visible_box=pred["visible_boxes"][k],
-                                     sigma=None if sig is None else sig[k])
-                           for k in range(len(pred["scores"]))]
+            out[p.name] = prediction_to_detections(pred)
     save_detections(args.out, out)
     n = sum(len(v) for v in out.values())
     print(f"{n} detections in {len(out)} images -> {args.out}")
@@ -58,6 +55,7 @@ def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score
     """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``, ``sigma``)."""
     from .dataset import read_ellipse_coco
     from .image_io import read_image_rgb
+    from .records import prediction_to_coco
 
     records = read_ellipse_coco(annotations, require_ellipse=False)
     results: list[dict] = []
@@ -66,13 +64,7 @@ def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score
         preds = det.predict([read_image_rgb(r.path) for r in chunk], batch_size=batch_size, score_thresh=score_thresh,
                             scale=scale, fruit_px=fruit_px)
         for rec, pred in zip(chunk, preds):
-            for k in range(len(pred["scores"])):
-                x0, y0, x1, y1 = (float(v) for v in pred["visible_boxes"][k])
-                item = {"image_id": rec.image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
-                        "score": float(pred["scores"][k]), "ellipse": [float(v) for v in pred["ellipses"][k]]}
-                if pred["sigmas"] is not None:
-                    item["sigma"] = [float(v) for v in pred["sigmas"][k]]
-                results.append(item)
+            results.extend(prediction_to_coco(pred, rec.image_id))
     return results
 
 

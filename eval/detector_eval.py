@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.records import prediction_to_coco
 from quadric_slam.ellipse import abs_angle_difference, normalize_ellipses
 from quadric_slam.iou import ellipse_iou_matrix
 
@@ -107,7 +108,7 @@ def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: 
     ``score``, ``ellipse`` (px, rad) and, when the model predicts it, ``sigma`` (1-sigma).
     """
     if read_image is None:
-        from detector.dataset import read_image_rgb as read_image
+        from detector.image_io import read_image_rgb as read_image
     results: list[dict] = []
     seconds = 0.0
     if warmup and len(records):
@@ -120,14 +121,7 @@ def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: 
         preds = detector.predict(images, batch_size=batch_size, score_thresh=score_thresh)
         seconds += time.perf_counter() - t0
         for rec, pred in zip(chunk, preds):
-            sig = pred.get("sigmas")
-            for k in range(len(pred["scores"])):
-                x0, y0, x1, y1 = (float(v) for v in pred["visible_boxes"][k])
-                item = {"image_id": rec.image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
-                        "score": float(pred["scores"][k]), "ellipse": [float(v) for v in pred["ellipses"][k]]}
-                if sig is not None:
-                    item["sigma"] = [float(v) for v in sig[k]]
-                results.append(item)
+            results.extend(prediction_to_coco(pred, rec.image_id))
     return results, seconds
 
 

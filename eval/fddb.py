@@ -393,7 +393,9 @@ def fold_metrics(items: Sequence[ImageDetections]) -> dict:
 
 def evaluate_fold(detector, fold_set: str | Path, batch_size: int = 8) -> tuple[list[dict], dict]:
     """Run ``detector`` on a converted fold; returns (COCO results with ``ellipse``, metrics dict)."""
-    from detector.dataset import read_ellipse_coco, read_image_rgb
+    from detector.dataset import read_ellipse_coco
+    from detector.image_io import read_image_rgb
+    from detector.records import prediction_to_coco
 
     records = read_ellipse_coco(fold_set)
     results: list[dict] = []
@@ -405,10 +407,7 @@ def evaluate_fold(detector, fold_set: str | Path, batch_size: int = 8) -> tuple[
             items.append(ImageDetections(gt_ellipses=rec.ellipses, pred_ellipses=p["ellipses"],
                                          pred_scores=p["scores"], width=rec.width, height=rec.height,
                                          key=rec.image_id))
-            for e, s, b in zip(p["ellipses"], p["scores"], p["visible_boxes"]):
-                results.append({"image_id": rec.image_id, "category_id": CATEGORY["id"],
-                                "ellipse": [float(x) for x in e], "score": float(s),
-                                "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]})
+            results.extend(prediction_to_coco(p, rec.image_id, CATEGORY["id"]))
     return results, fold_metrics(items)
 
 

@@ -61,6 +61,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from detector.records import prediction_to_coco
 from quadric_slam.detection_metrics import (COCO_IOU_THRESHOLDS, Criteria, DetectionEvaluator, ImageDetections,
                                             box_iou_matrix)
 from quadric_slam.ellipse import ellipse_bbox
@@ -256,20 +257,6 @@ def ellipse_metrics(set_path: str | Path, results: list[dict], kind: str) -> dic
 # --------------------------------------------------------------------------- running the detector
 
 
-def prediction_results(image_id: int, pred: dict) -> list[dict]:
-    """One image's ``detector.predict`` output as COCO results (visible ``bbox`` ``[x, y, w, h]``)."""
-    out = []
-    sig = pred.get("sigmas")
-    for k in range(len(pred["scores"])):
-        x0, y0, x1, y1 = (float(v) for v in pred["visible_boxes"][k])
-        item = {"image_id": image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
-                "score": float(pred["scores"][k]), "ellipse": [float(v) for v in pred["ellipses"][k]]}
-        if sig is not None:
-            item["sigma"] = [float(v) for v in sig[k]]
-        out.append(item)
-    return out
-
-
 def run_detector(detector, records: Sequence, batch_size: int = 8, scale: float | None = None,
                  fruit_px: float | None = None, read_image: Callable | None = None) -> tuple[list[dict], dict]:
     """``(COCO results, timing)`` of ``detector`` (an :class:`detector.inference.EllipseDetector`)
@@ -277,7 +264,7 @@ def run_detector(detector, records: Sequence, batch_size: int = 8, scale: float 
     decoding excluded, after one untimed warm-up image), ``mean_scale`` / ``min_scale`` /
     ``max_scale`` (the working scale chosen per image: model px per input px)."""
     if read_image is None:
-        from detector.dataset import read_image_rgb as read_image
+        from detector.image_io import read_image_rgb as read_image
     results: list[dict] = []
     scales: list[float] = []
     seconds = 0.0
@@ -291,7 +278,7 @@ def run_detector(detector, records: Sequence, batch_size: int = 8, scale: float 
         preds = detector.predict(images, batch_size=step, scale=scale, fruit_px=fruit_px)
         seconds += time.perf_counter() - t0
         for rec, pred in zip(chunk, preds):
-            results += prediction_results(rec.image_id, pred)
+            results += prediction_to_coco(pred, rec.image_id)
             if pred.get("scale") is not None:
                 scales.append(float(pred["scale"]))
     n = len(records)
@@ -409,7 +396,7 @@ def detections_figure(records: Sequence, results: Sequence[dict], n: int, score_
     from .contact_sheet import tile_grid
 
     if read_image is None:
-        from detector.dataset import read_image_rgb as read_image
+        from detector.image_io import read_image_rgb as read_image
     kind = split_kind(records)
     picked = pick_figure_records(records, n)
     images = {im.image_id: im for im in split_images(picked, results)}

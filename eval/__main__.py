@@ -19,6 +19,7 @@ COMMANDS = {
     "real-photos": ("eval.real_photos", "run a detector on a split of real photos (ACFR apples, Pear640) and score it"),
     "calibrate-scores": ("eval.score_calibration", "fit the detector's score calibration (0.5 = best F1) on validation photos"),
     "rof-table": ("eval.rof_table", "Table ROF (tab:real): real-photos metrics beside the paper's rows"),
+    "fuzz-inputs": ("eval.input_fuzz", "hostile-input fuzzing of localize, detector detect and eval metrics (the exit-2 promise)"),
 }
 
 

@@ -18,7 +18,6 @@ Annotation conventions (DESIGN.md, "2D training and test sets"), for every objec
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -27,14 +26,9 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from quadric_slam.ellipse import ellipse_to_conic
-from quadric_slam.scene_io import atomic_write_bytes
+from quadric_slam.scene_io import atomic_write_bytes, atomic_write_json
 
 CATEGORY = {"id": 1, "name": "object", "supercategory": "object"}
-
-
-def write_json_atomic(path: str | Path, obj: Any, indent: int | None = None) -> None:
-    """Write ``obj`` as JSON to ``path`` via a temporary file and a rename."""
-    atomic_write_bytes(Path(path), json.dumps(obj, indent=indent).encode("utf-8"))
 
 
 def write_png_atomic(path: str | Path, rgb: np.ndarray, compression: int | None = None) -> None:
@@ -153,7 +147,7 @@ class CocoBuilder:
         return {"info": self.info, "images": self.images, "annotations": self.annotations, "categories": [CATEGORY]}
 
     def write(self, path: str | Path) -> None:
-        write_json_atomic(path, self.to_dict())
+        atomic_write_json(path, self.to_dict(), indent=None)
 
 
 def poses_dict(K: np.ndarray, width: int, height: int, views: list[tuple[str, np.ndarray]]) -> dict:

@@ -99,9 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval contact-sheet", description=__doc__.split("\n\n")[0])
     p.add_argument("--set", required=True, help="COCO+ellipse annotations.json")
     p.add_argument("--out", required=True, help="output PNG")
-    p.add_argument("--n", type=int, default=16)
-    p.add_argument("--cols", type=int, default=4)
-    p.add_argument("--scale", type=int, default=2)
+    p.add_argument("--n", type=int, default=16, help="samples drawn (default 16)")
+    p.add_argument("--cols", type=int, default=4, help="samples per row (default 4)")
+    p.add_argument("--scale", type=int, default=2, help="pixel magnification of each sample (default 2)")
     p.add_argument("--seed", type=int, default=0, help="0: evenly spaced samples; > 0: a random sample")
     args = p.parse_args(argv)
     if args.n < 1 or args.cols < 1 or args.scale < 1:

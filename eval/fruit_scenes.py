@@ -90,9 +90,10 @@ from tqdm import tqdm
 
 from quadric_slam.camera import Camera, look_at
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
+from quadric_slam.scene_io import atomic_write_json
 
 from . import domain_randomization as dr
-from .coco_io import CocoBuilder, gt_dict, object_annotations, poses_dict, to_uint8, write_json_atomic, write_png_atomic
+from .coco_io import CocoBuilder, gt_dict, object_annotations, poses_dict, to_uint8, write_png_atomic
 from .render import KIND_CAPSULE, KIND_ELLIPSOID, KIND_LEAF, Primitives, cast
 from .textures import hsv_color, orchard_background, value_noise
 
@@ -479,7 +480,7 @@ def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int,
             coco.add_image(rec["file_name"], size, size, anns, scene=rec["scene"], view=rec["view"])
             views.append(rec)
         scenes.append({"scene": len(scenes), "ellipsoids": result["gt"]["ellipsoids"], "views": views})
-    write_json_atomic(out_dir / "scenes.json", {"units": "m", "width": size, "height": size, "scenes": scenes})
+    atomic_write_json(out_dir / "scenes.json", {"units": "m", "width": size, "height": size, "scenes": scenes}, indent=None)
     coco.write(out_dir / "annotations.json")
     return coco.to_dict()
 
@@ -524,8 +525,8 @@ def _render_3d_setting(task: tuple) -> dict:
             views.append((name, poses[k]))
             records.append({"file_name": f"setting_{index:02d}/{name}", "scene": index, "view": v,
                             "annotations": _view_annotations(cluster, ids, ellipses)})
-        write_json_atomic(setting / "poses.json", poses_dict(K, size, size, views), indent=1)
-        write_json_atomic(setting / "gt.json", gt, indent=1)
+        atomic_write_json(setting / "poses.json", poses_dict(K, size, size, views), indent=1)
+        atomic_write_json(setting / "gt.json", gt, indent=1)
         result[folder] = records
     return result
 
@@ -568,11 +569,11 @@ def main(argv: list[str] | None = None) -> int:
                         "shadows, real-photo backgrounds, denser foliage (see eval/domain_randomization.py)")
     p.add_argument("--real-root", default=None,
                    help=f"real-photo folder for --domain-randomize backgrounds (train splits only; default {dr.DEFAULT_REAL_ROOT})")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the whole set (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering in parallel (default 1)")
     p.add_argument("--example-scene", type=int, metavar="N_VIEWS", default=0,
                    help="write only one scene folder (3D setting --example-index, N_VIEWS views) into --out")
-    p.add_argument("--example-index", type=int, default=0)
+    p.add_argument("--example-index", type=int, default=0, help="which 3D setting --example-scene writes (default 0)")
     args = p.parse_args(argv)
     for name in ("train_images", "test_images", "scenes_3d", "views_3d", "views_3d_10", "seed"):
         if getattr(args, name) < 0:

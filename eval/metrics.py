@@ -20,7 +20,6 @@ prediction has no ``category_id`` the set must have exactly one category.
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 

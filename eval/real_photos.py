@@ -484,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scale", type=float, help="fixed working scale (model px per input px); default automatic")
     g.add_argument("--fruit-px", type=float, help="the fruit's typical diameter in input px (sets the scale)")
     p.add_argument("--figure", type=int, default=0, metavar="N", help="draw N images into DIR/detections.png")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=8, help="images (or tiles) per forward pass (default 8)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--max-images", type=int, help="only the split's first N images (quick checks)")
     return p

@@ -233,8 +233,10 @@ def render_study(doc: dict, out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval regression-study", description=__doc__.split("\n\n")[0])
-    ap.add_argument("step", choices=("train", "evaluate", "render", "all"))
-    ap.add_argument("--profile", default="cpu", choices=tuple(STUDY_ITERS))
+    ap.add_argument("step", choices=("train", "evaluate", "render", "all"),
+                    help="train the five strategies, evaluate them, render the figure, or all three in order")
+    ap.add_argument("--profile", default="cpu", choices=tuple(STUDY_ITERS),
+                    help="iterations per strategy: " + ", ".join(f"{k} {v}" for k, v in STUDY_ITERS.items()))
     ap.add_argument("--runs", default=None, help="run folders (default runs/regression_study/PROFILE)")
     ap.add_argument("--out", default=None,
                     help="output stem (.json, .md, .png; default results/tables/PROFILE/regression_study)")

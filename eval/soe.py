@@ -253,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output folder (gets train/ and test/)")
     p.add_argument("--train", type=int, default=15000, help="training images")
     p.add_argument("--test", type=int, default=1500, help="test images")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the whole set (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering in parallel (default 1)")
     p.add_argument("--layout", choices=tuple(LAYOUTS), default="occluded",
                    help="occluded: the SOE set; separated: Fig. 7's unoccluded ellipses")
     args = p.parse_args(argv)

@@ -100,8 +100,10 @@ def train_rows(profile: str, dataset: str, keys: list[str], runs: Path, data: Pa
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval tables", description=__doc__.split("\n\n")[0])
-    ap.add_argument("step", choices=("train", "evaluate", "render", "all"))
-    ap.add_argument("--profile", default="cpu", choices=("cpu", "paper"))
+    ap.add_argument("step", choices=("train", "evaluate", "render", "all"),
+                    help="train the rows, evaluate them, render the tables, or all three in order")
+    ap.add_argument("--profile", default="cpu", choices=("cpu", "paper"),
+                    help="cpu: the budget that fits this machine (default); paper: the paper's schedule (a GPU)")
     ap.add_argument("--dataset", default="sof", choices=tuple(DATASETS), help="sof (fruit scenes) or soe")
     ap.add_argument("--rows", default="all",
                     help=f"comma list of rows (default all: {', '.join(ROW_KEYS)}; on soe the paper's seven)")

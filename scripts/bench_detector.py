@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from detector.augment import AugmentParams, Sample, augment_sample  # noqa: E402
 from detector.config import TrainConfig  # noqa: E402

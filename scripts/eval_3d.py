@@ -55,7 +55,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images  # noqa: E402

@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
 from quadric_slam.errors import InputError  # noqa: E402

@@ -68,6 +68,8 @@ def read_weights_config(path: str | Path) -> tuple[ModelConfig, dict]:
         data = json.loads(cfg_path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(file, None, None, f"not valid JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # an integer past Python's 4300-digit limit, nesting too deep
+        raise InputError(file, None, None, f"not valid JSON ({str(exc).splitlines()[0][:100]})") from None
     if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT:
         raise InputError(file, None, "format", f"expected \"{WEIGHTS_FORMAT}\" (not an Ellipse R-CNN weights config)")
     if data.get("version") != WEIGHTS_VERSION:
@@ -165,6 +167,9 @@ def build_model_from_weights(path: str | Path, device: str | torch.device = "cpu
     from .baselines import build_detector
 
     weights = load_weights(path)
-    model = build_detector(weights.config)
+    try:
+        model = build_detector(weights.config)
+    except (TypeError, ValueError) as exc:  # an architecture the config's fields cannot make (e.g. anchors per level)
+        raise InputError(str(config_path_for(path)), None, "model", str(exc).splitlines()[0]) from None
     load_state_into(model, weights)
     return model.to(device).eval(), weights.config, weights.metadata

@@ -65,9 +65,7 @@ def check_output_file(path: str, flag: str) -> None:
     p = Path(path)
     if p.is_dir():
         raise InputError(str(p), None, None, f"{flag} names a folder, not a file")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise InputError(str(p), None, None, f"{flag}: the file exists and is not writable")
-    check_output_dir(p.parent, flag)
+    check_output_dir(p.parent, flag)  # outputs are replaced by rename, so the folder must be writable
 
 
 def check_output_dir(path, flag: str) -> None:
@@ -84,5 +82,18 @@ def check_output_dir(path, flag: str) -> None:
         q = q.parent
     if not q.is_dir():
         raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is a file, so the folder cannot be made")
-    if not os.access(q, os.W_OK | os.X_OK):
-        raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is not writable")
+    _probe_writable(q, path, flag)
+
+
+def _probe_writable(folder, path, flag: str) -> None:
+    """Create and remove a file in ``folder``: the only test that also holds for root, immutable folders
+    and read-only filesystems (``os.access`` says yes to root everywhere)."""
+    import os
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=folder)
+    except OSError as exc:
+        raise InputError(str(path), None, None, f"{flag}: {str(folder)!r} is not writable ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(probe)

@@ -103,17 +103,13 @@ def test_localize_hostile_inputs_exit_2(scene_dir, tmp_path, capsys, case, words
     assert not out.exists() or not any(out.iterdir())
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes everywhere")
 def test_localize_unwritable_out_exit_2(scene_dir, tmp_path, capsys):
+    """A folder that cannot be written (here /proc, read-only even for root) fails before any work."""
     d = _copy(scene_dir, tmp_path)
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    locked.chmod(0o500)
-    try:
-        assert _localize(d, locked / "out") == 2
-        _assert_one_line(capsys, "--out", "not writable")
-    finally:
-        locked.chmod(0o700)
+    assert _localize(d, Path("/proc/ellipse_rcnn_out")) == 2
+    _assert_one_line(capsys, "--out", "not writable")
+    assert detector_main(["detect", "--images", str(d), "--out", "/proc/ellipse_rcnn_dets.json"]) == 2
+    _assert_one_line(capsys, "--out", "not writable")
 
 
 def test_localize_rrd_naming_a_folder_exit_2(scene_dir, tmp_path, capsys):

@@ -26,7 +26,13 @@ Only the camera poses and the ellipses are used (no appearance). The method:
    into the views they missed by a Hungarian assignment per view
    (``scipy.optimize.linear_sum_assignment``) over the still unused detections.
 5. A second round seeds hypotheses from *every* view pair among the leftover
-   detections (objects seen in few views); what remains is reported unassigned.
+   detections (objects seen in few views).
+6. **Verification with the full ellipsoid** (:mod:`fusion.verification`): each
+   track's closed-form ellipsoid is fitted and every member tested against its
+   exact image; members that do not fit are swapped with another track's,
+   replaced or evicted, tracks whose ellipsoids coincide are merged, and
+   two-view tracks take the epipolar tangency test. What remains is reported
+   unassigned.
 
 When a detection carries an ``object_id`` (a known association), it is used
 as is: those detections form their tracks directly and take no part in the
@@ -51,6 +57,31 @@ from tqdm import tqdm
 
 from quadric_slam.camera import Camera
 from quadric_slam.ellipse import dual_conic_to_ellipse
+from quadric_slam.ellipsoid import Ellipsoid
+
+from .verification import TrackVerifier, VerificationConfig
+
+
+MIN_STRONG_MEMBERS = 2  # an object is founded by at least two detections that are not weak
+WEAK_REASON = (f"no consistent detection of the same object in another view with at least {MIN_STRONG_MEMBERS} strong ones "
+               "(a low-score or high-sigma detection may join an object but never founds one)")
+
+
+def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray, config: "AssociationConfig") -> np.ndarray:
+    """Weak flags (N,) of one view's detections: score below ``seed_min_score`` or centre sigma above
+    ``seed_max_sigma_rel`` x the ellipse's mean radius ``sqrt(a b)``.
+
+    ``scores`` (N,) with NaN for "no score" (never weak by score); ``sigmas`` (N, 5) with NaN rows for
+    "no sigma" (never weak by sigma).
+    """
+    e = np.asarray(ellipses, float).reshape(-1, 5)
+    sc = np.asarray(scores, float).reshape(len(e))
+    sg = np.asarray(sigmas, float).reshape(len(e), 5)
+    centre_sigma = np.sqrt(0.5 * (sg[:, 0] ** 2 + sg[:, 1] ** 2))
+    with np.errstate(invalid="ignore"):
+        low = sc < config.seed_min_score
+        vague = centre_sigma > config.seed_max_sigma_rel * ellipse_mean_radius(e)
+    return low | vague
 
 
 @dataclass
@@ -85,6 +116,14 @@ class AssociationConfig:
     min_parallax_deg: float = 2.0
     """View pairs whose triangulation angle at the scene is below this seed no hypotheses."""
     ideal_parallax_deg: float = 40.0
+    verify: bool = True
+    """Run the full-ellipsoid verification (step 6 of the module docstring)."""
+    seed_min_score: float = 0.5
+    """Detections scoring below this are weak: they join objects, never seed them (the shipped detector's
+    calibrated operating point is 0.5; ``localize --score-thresh`` drops detections below its own threshold)."""
+    seed_max_sigma_rel: float = 0.25
+    """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
 
 
 @dataclass
@@ -103,6 +142,8 @@ class Association:
     track_ids: list[int | None] = field(default_factory=list)
     unassigned: list[tuple[int, int]] = field(default_factory=list)
     unassigned_reason: list[str] = field(default_factory=list)
+    ellipsoids: list[Ellipsoid | None] = field(default_factory=list)
+    """Per track, the closed-form ellipsoid the verification fitted (None: known id, two views, or no fit)."""
 
 
 # ----------------------------------------------------------------------------- geometry helpers
@@ -177,9 +218,11 @@ def triangulate_rays(origins: np.ndarray, directions: np.ndarray, weights: np.nd
 class _Views:
     """Per-view arrays shared by the association steps."""
 
-    def __init__(self, cameras: list[Camera], ellipses: list[np.ndarray]):
+    def __init__(self, cameras: list[Camera], ellipses: list[np.ndarray], weak: list[np.ndarray] | None = None):
         self.cameras = cameras
         self.ellipses = [np.asarray(e, float).reshape(-1, 5) for e in ellipses]
+        self.weak = [np.zeros(len(e), bool) for e in self.ellipses] if weak is None else [
+            np.asarray(w, bool).reshape(len(e)) for w, e in zip(weak, self.ellipses)]
         self.sizes = [ellipse_mean_radius(e) for e in self.ellipses]
         self.rays = [centre_rays(c, e[:, :2]) for c, e in zip(cameras, self.ellipses)]
         self.origins = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
@@ -570,9 +613,10 @@ def _merge_duplicate_spheres(centres: np.ndarray, radii: np.ndarray, cell: float
 def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.ndarray], config: AssociationConfig,
                      progress: bool = False) -> list[dict[int, int]]:
     active = [~u for u in used]
+    seeding = [a & ~w for a, w in zip(active, views.weak)]  # weak detections join hypotheses, never seed them
     cs, rs = [], []
     for i, j in tqdm(pairs, desc="associating", unit="view pair", file=sys.stderr, disable=not progress):
-        c, r = _pair_hypotheses(views, i, j, active, config)
+        c, r = _pair_hypotheses(views, i, j, seeding, config)
         cs.append(c)
         rs.append(r)
     if not cs:
@@ -600,18 +644,22 @@ def associate(
     object_ids: list[np.ndarray] | None = None,
     config: AssociationConfig | None = None,
     progress: bool = False,
+    weak: list[np.ndarray] | None = None,
 ) -> Association:
     """Group detections of posed views into objects.
 
     ``cameras[v]`` and ``ellipses[v]`` (N_v, 5) describe view v. ``object_ids[v]``
     (N_v,) int, with -1 for "unknown", gives known associations, used as is (the
-    caller checks that an id appears at most once per view). Returns an
+    caller checks that an id appears at most once per view). ``weak[v]`` (N_v,) bool
+    marks weak detections (low score or high sigma, see :func:`weak_detections`):
+    they may join an object but never seed one, and an object needs at least
+    ``MIN_STRONG_MEMBERS`` detections that are not weak. Returns an
     :class:`Association`; tracks with known ids come first, in increasing id.
     """
     config = config or AssociationConfig()
     if len(cameras) != len(ellipses):
         raise ValueError("one ellipse array per camera is required")
-    views = _Views(cameras, ellipses)
+    views = _Views(cameras, ellipses, weak)
     used = [np.zeros(len(e), bool) for e in views.ellipses]
     known: dict[int, dict[int, int]] = {}
     if object_ids is not None:
@@ -636,6 +684,14 @@ def associate(
                     left[view][d] = False
             geo += _geometric_round(views, list(combinations(range(len(views)), 2)), [~x for x in left], config)
             geo = reassign_per_view(views, geo, free, config)
+    geo_ellipsoids: list[Ellipsoid | None] = [None] * len(geo)
+    if geo and config.verify:
+        vconf = VerificationConfig(**{**config.verification.__dict__, "min_views": config.min_views})
+        geo, geo_ellipsoids = TrackVerifier(cameras, views.ellipses, vconf).verify(geo, free)
+    strong = [sum(not views.weak[v][d] for v, d in tr.items()) >= MIN_STRONG_MEMBERS for tr in geo]
+    weak_only = [tr for tr, ok in zip(geo, strong) if not ok]
+    geo = [tr for tr, ok in zip(geo, strong) if ok]
+    geo_ellipsoids = [e for e, ok in zip(geo_ellipsoids, strong) if ok]
 
     tracks = tracks_known + geo
     ids: list[int | None] = [*known_ids, *([None] * len(geo))]
@@ -645,9 +701,14 @@ def associate(
     for ti in small:  # known-id objects seen in too few views
         for view, d in tracks[ti].items():
             reasons[(view, d)] = f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), fewer than {config.min_views}"
+    for tr in weak_only:
+        for view, d in tr.items():
+            reasons[(view, d)] = WEAK_REASON
     keep = [ti for ti in range(len(tracks)) if ti not in set(small)]
+    all_ellipsoids = [None] * len(tracks_known) + list(geo_ellipsoids)
     result.tracks = [tracks[ti] for ti in keep]
     result.track_ids = [ids[ti] for ti in keep]
+    result.ellipsoids = [all_ellipsoids[ti] for ti in keep]
     result.centers, result.radii = _track_spheres(views, result.tracks)
     in_track = [np.zeros(len(e), bool) for e in views.ellipses]
     for tr in result.tracks:
@@ -656,5 +717,6 @@ def associate(
     for view, mask in enumerate(in_track):
         for d in np.flatnonzero(~mask):
             result.unassigned.append((view, int(d)))
-            result.unassigned_reason.append(reasons.get((view, int(d)), "no consistent detection of the same object in another view"))
+            default = WEAK_REASON if views.weak[view][d] else "no consistent detection of the same object in another view"
+            result.unassigned_reason.append(reasons.get((view, int(d)), default))
     return result

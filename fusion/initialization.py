@@ -26,6 +26,13 @@ positive eigenvalue) or its centre is behind a camera, it falls back to a sphere
 centre with the rough radius (also shrunk if needed). :func:`initialize_ellipsoid_detailed` tells
 which path was taken.
 
+Ill-conditioned fits (>= 3 views): when the free solution gives no ellipsoid, needs its eigenvalues
+clamped, or is flatter than ``MAX_LINEAR_ASPECT`` (a narrow baseline leaves the radius along the
+viewing direction almost free, and noise sends it to zero), the solve is repeated in the two-view
+form below, with the ridge toward the rough sphere (method ``'linear-regularised'``), and if that is
+still clamped or flatter than the limit, the sphere fallback; exact ellipses of a real ellipsoid
+never take this path (their solution is the ellipsoid itself).
+
 Two views leave a one-parameter family of dual quadrics tangent to both viewing cones. With
 ``allow_two_views`` the member closest (in normalised ``vech`` terms) to the rough sphere is taken:
 the solve fixes ``Q*'[3,3] = -1`` and adds the ridge ``TWO_VIEW_RIDGE * |vech(Q*') - vech(diag(1,1,1,-1))|``.
@@ -45,6 +52,7 @@ MIN_RADIUS_FRACTION = 1e-2  # eigenvalue clamp: no radius below 1 % of the large
 TWO_VIEW_RIDGE = 0.01  # weight of the sphere prior in the two-view solve (normalised units)
 SHRINK_MARGIN = 0.9  # shrunk ellipsoids keep 10 % of the distance to the nearest camera plane
 DEFAULT_MIN_RAY_ANGLE_DEG = 0.5  # viewing rays closer to parallel than this are degenerate
+MAX_LINEAR_ASPECT = 8.0  # a >= 3-view linear solution flatter than this (largest / smallest radius) is ill-conditioned
 
 _IU4 = np.triu_indices(4)
 _IU3 = np.triu_indices(3)
@@ -84,8 +92,8 @@ class InitializationResult:
     """The initial ellipsoid and how it was found.
 
     ``method``: ``'linear'`` (the SVD solve, possibly with clamped eigenvalues), ``'linear-shrunk'``
-    (radii shrunk to keep it in front of every camera), ``'sphere-fallback'`` (triangulated centre,
-    rough radius). ``clamped``: eigenvalues were clamped. ``singular_values``: of the normalised system.
+    (radii shrunk to keep it in front of every camera), ``'linear-regularised'`` (``-shrunk``) (the
+    ridge solve of an ill-conditioned fit), ``'sphere-fallback'`` (triangulated centre, rough radius). ``clamped``: eigenvalues were clamped. ``singular_values``: of the normalised system.
     """
 
     ellipsoid: Ellipsoid
@@ -96,15 +104,49 @@ class InitializationResult:
     rough_radius: float
 
 
-def _viewing_rays(cameras: list[Camera], ellipses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+@dataclass
+class CameraStack:
+    """The arrays of N cameras the solve needs, computed once: ``K`` (N, 3, 3), ``P`` (N, 3, 4),
+    ``world_to_camera`` (N, 4, 4), ``camera_to_world`` (N, 4, 4) and the centres (N, 3), metres.
+
+    Build it with :meth:`of`; :meth:`take` selects views (a caller fitting many tracks over the same
+    views builds one stack and takes each track's views, instead of re-inverting every pose)."""
+
+    K: np.ndarray
+    P: np.ndarray
+    world_to_camera: np.ndarray
+    camera_to_world: np.ndarray
+    centers: np.ndarray
+
+    @classmethod
+    def of(cls, cameras: list[Camera]) -> "CameraStack":
+        k = np.stack([np.asarray(c.K, float) for c in cameras])
+        c2w = np.stack([np.asarray(c.camera_to_world, float) for c in cameras])
+        rot_t = np.swapaxes(c2w[:, :3, :3], 1, 2)
+        w2c = np.zeros_like(c2w)
+        w2c[:, :3, :3] = rot_t
+        w2c[:, :3, 3] = -np.einsum("nij,nj->ni", rot_t, c2w[:, :3, 3])
+        w2c[:, 3, 3] = 1.0
+        return cls(k, k @ w2c[:, :3, :], w2c, c2w, c2w[:, :3, 3].copy())
+
+    def take(self, idx) -> "CameraStack":
+        idx = np.asarray(idx, np.int64)
+        return CameraStack(self.K[idx], self.P[idx], self.world_to_camera[idx], self.camera_to_world[idx], self.centers[idx])
+
+    def __len__(self) -> int:
+        return len(self.K)
+
+    def depths(self, points: np.ndarray) -> np.ndarray:
+        """Camera depth ``z`` (N,) of one world point (3,) in each camera."""
+        return self.world_to_camera[:, 2, :3] @ np.asarray(points, float) + self.world_to_camera[:, 2, 3]
+
+
+def _viewing_rays(cams: CameraStack, ellipses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Origins (N, 3) and unit world directions (N, 3) of the rays through the ellipse centres."""
-    origins = np.stack([c.center for c in cameras])
-    dirs = []
-    for cam, e in zip(cameras, ellipses):
-        d_cam = np.linalg.solve(cam.K, np.array([e[0], e[1], 1.0]))
-        d = cam.camera_to_world[:3, :3] @ d_cam
-        dirs.append(d / np.linalg.norm(d))
-    return origins, np.stack(dirs)
+    homog = np.concatenate([ellipses[:, :2], np.ones((len(ellipses), 1))], axis=1)
+    d_cam = np.linalg.solve(cams.K, homog[:, :, None])[:, :, 0]
+    d = np.einsum("nij,nj->ni", cams.camera_to_world[:, :3, :3], d_cam)
+    return cams.centers, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def triangulate_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -143,11 +185,11 @@ def _image_normalisation(e: np.ndarray) -> np.ndarray:
     return h
 
 
-def _linear_system(cameras: list[Camera], ellipses: np.ndarray, tw_inv: np.ndarray) -> np.ndarray:
+def _linear_system(cams: CameraStack, ellipses: np.ndarray, tw_inv: np.ndarray) -> np.ndarray:
     """The stacked normalised system (6N, 10 + N) over ``(vech(Q*'), beta_1..beta_N)``."""
-    n = len(cameras)
+    n = len(cams)
     h = _image_normalisation(ellipses)
-    p = h @ np.stack([c.P for c in cameras]) @ tw_inv
+    p = h @ cams.P @ tw_inv
     p /= np.linalg.norm(p, axis=(1, 2), keepdims=True)
     unit = ellipses.copy()
     unit[:, :2] = 0.0
@@ -183,21 +225,20 @@ def _solve_two_view(system: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w[:10], np.linalg.svd(system, compute_uv=False)
 
 
-def _shrink_to_front(center: np.ndarray, shape: np.ndarray, cameras: list[Camera]) -> float:
+def _shrink_to_front(center: np.ndarray, shape: np.ndarray, cams: CameraStack) -> float:
     """Largest factor ``k <= 1`` (times the margin) of the radii keeping the ellipsoid in front of all cameras."""
-    k = 1.0
-    for cam in cameras:
-        w2c = cam.world_to_camera
-        n = w2c[2, :3]
-        depth = float(n @ center + w2c[2, 3])
-        support = float(np.sqrt(n @ shape @ n))
-        if support >= depth:
-            k = min(k, SHRINK_MARGIN * depth / support)
-    return k
+    n = cams.world_to_camera[:, 2, :3]  # world direction of each camera's +z axis
+    depth = cams.depths(center)
+    support = np.sqrt(np.einsum("ni,ij,nj->n", n, shape, n))
+    over = support >= depth
+    return float(min(1.0, np.min(SHRINK_MARGIN * depth[over] / support[over]))) if over.any() else 1.0
 
 
-def _all_in_front(e: Ellipsoid, cameras: list[Camera]) -> bool:
-    return all(e.min_depth(c) > 0 and not bool(e.contains(c.center)) for c in cameras)
+def _all_in_front(e: Ellipsoid, cams: CameraStack) -> bool:
+    """The whole ellipsoid is in front of every camera plane and no camera centre lies inside it."""
+    n = cams.world_to_camera[:, 2, :3]
+    min_depth = cams.depths(e.center) - np.sqrt(np.einsum("ni,ij,nj->n", n, e.shape_matrix, n))
+    return bool(np.all(min_depth > 0) and not np.any(e.contains(cams.centers)))
 
 
 def initialize_ellipsoid_detailed(
@@ -206,8 +247,12 @@ def initialize_ellipsoid_detailed(
     *,
     allow_two_views: bool = True,
     min_ray_angle_deg: float = DEFAULT_MIN_RAY_ANGLE_DEG,
+    max_aspect: float = MAX_LINEAR_ASPECT,
+    camera_stack: CameraStack | None = None,
 ) -> InitializationResult:
-    """:func:`initialize_ellipsoid` with the path taken and the diagnostics (see the module docstring)."""
+    """:func:`initialize_ellipsoid` with the path taken and the diagnostics (see the module docstring).
+
+    ``camera_stack``: the cameras' arrays, if the caller has them (``CameraStack.of(cameras)``)."""
     ell = np.asarray(ellipses, float)
     if ell.ndim != 2 or ell.shape[1] != 5:
         raise ValueError(f"ellipses must have shape (N, 5), got {ell.shape}")
@@ -219,58 +264,71 @@ def initialize_ellipsoid_detailed(
     if n == 2 and not allow_two_views:
         raise GeometryError("needs at least 3 views for the closed-form solve (2 given, allow_two_views=False)")
     ell = normalize_ellipses(ell)
+    cams = camera_stack if camera_stack is not None else CameraStack.of(cameras)
 
-    origins, dirs = _viewing_rays(cameras, ell)
+    origins, dirs = _viewing_rays(cams, ell)
     _check_ray_geometry(dirs, min_ray_angle_deg)
     rough_center = triangulate_rays(origins, dirs)
-    depths = np.array([float(c.to_camera(rough_center)[2]) for c in cameras])
+    depths = cams.depths(rough_center)
     if np.any(depths <= 0):
         raise GeometryError("degenerate geometry: the viewing rays through the ellipse centres meet behind a camera")
-    focal = np.array([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cameras])
+    focal = np.sqrt(cams.K[:, 0, 0] * cams.K[:, 1, 1])
     rough_radius = float(np.mean(depths * np.sqrt(ell[:, 2] * ell[:, 3]) / focal))
 
     world_scale = rough_radius if n == 2 else float(np.sqrt(np.mean(np.sum((origins - rough_center) ** 2, axis=1))))
     tw = _world_normalisation(rough_center, world_scale)
     tw_inv = np.linalg.inv(tw)
-    system = _linear_system(cameras, ell, tw_inv)
+    system = _linear_system(cams, ell, tw_inv)
     q_vech, sv = _solve_two_view(system) if n == 2 else _solve_homogeneous(system)
-    q = tw_inv @ unvech_quadric(q_vech) @ tw_inv.T
-
-    def fallback() -> InitializationResult:
+    out = _ellipsoid_from_solution(tw_inv @ unvech_quadric(q_vech) @ tw_inv.T, cams)
+    if n > 2 and (out is None or out[1] or out[0].radii.max() > max_aspect * out[0].radii.min()):
+        # ill-conditioned: the free solution is no ellipsoid, or a clamped / implausibly flat one (a narrow
+        # baseline leaves the depth-direction radius almost free). Fall back to the regularised solve,
+        # in normalised units centred on the rough sphere (the two-view solve's ridge toward it).
+        tw_r = _world_normalisation(rough_center, rough_radius)
+        tw_r_inv = np.linalg.inv(tw_r)
+        q_vech_r, _ = _solve_two_view(_linear_system(cams, ell, tw_r_inv))
+        reg = _ellipsoid_from_solution(tw_r_inv @ unvech_quadric(q_vech_r) @ tw_r_inv.T, cams)
+        if reg is not None and not reg[1] and reg[0].radii.max() <= max_aspect * reg[0].radii.min():
+            return InitializationResult(reg[0], "linear-regularised" + reg[2], False, sv, rough_center, rough_radius)
+        out = None  # not even the regularised solve gives a plausible ellipsoid: the sphere
+    if out is None:
         sphere = Ellipsoid(rough_center, np.full(3, rough_radius), np.eye(3))
-        k = _shrink_to_front(rough_center, sphere.shape_matrix, cameras)
+        k = _shrink_to_front(rough_center, sphere.shape_matrix, cams)
         sphere = Ellipsoid(rough_center, np.full(3, rough_radius * k), np.eye(3))
         return InitializationResult(sphere, "sphere-fallback", False, sv, rough_center, rough_radius)
+    return InitializationResult(out[0], "linear" + out[2], out[1], sv, rough_center, rough_radius)
 
+
+def _ellipsoid_from_solution(q: np.ndarray, cams: CameraStack) -> tuple[Ellipsoid, bool, str] | None:
+    """The nearest valid ellipsoid to a solved ``Q*`` (world), whether eigenvalues were clamped, and
+    ``''`` or ``'-shrunk'``; None when ``Q*`` gives no ellipsoid in front of the cameras."""
     scale = -q[3, 3]
     if not np.all(np.isfinite(q)) or abs(scale) < 1e-12 * np.abs(q).max():
-        return fallback()
+        return None
     q = q / scale
     center = -q[:3, 3]
     shape = q[:3, :3] + np.outer(center, center)
     shape = 0.5 * (shape + shape.T)
     w, v = np.linalg.eigh(shape)
     if w[-1] <= 0 or not np.all(np.isfinite(w)):
-        return fallback()
+        return None
     floor = (MIN_RADIUS_FRACTION**2) * w[-1]
     clamped = bool(w[0] < floor)
     w = np.maximum(w, floor)
-    if any(float(c.to_camera(center)[2]) <= 0 for c in cameras):
-        return fallback()
+    if np.any(cams.depths(center) <= 0):
+        return None
     order = np.argsort(w)[::-1]
     w, v = w[order], v[:, order]
     if np.linalg.det(v) < 0:
         v[:, 2] = -v[:, 2]
     radii = np.sqrt(w)
     ellipsoid = Ellipsoid(center, radii, v)
-    method = "linear"
-    if not _all_in_front(ellipsoid, cameras):
-        k = _shrink_to_front(center, ellipsoid.shape_matrix, cameras)
-        ellipsoid = Ellipsoid(center, radii * k, v)
-        method = "linear-shrunk"
-        if not _all_in_front(ellipsoid, cameras):
-            return fallback()
-    return InitializationResult(ellipsoid, method, clamped, sv, rough_center, rough_radius)
+    if _all_in_front(ellipsoid, cams):
+        return ellipsoid, clamped, ""
+    k = _shrink_to_front(center, ellipsoid.shape_matrix, cams)
+    ellipsoid = Ellipsoid(center, radii * k, v)
+    return (ellipsoid, clamped, "-shrunk") if _all_in_front(ellipsoid, cams) else None
 
 
 def initialize_ellipsoid(
@@ -279,6 +337,7 @@ def initialize_ellipsoid(
     *,
     allow_two_views: bool = True,
     min_ray_angle_deg: float = DEFAULT_MIN_RAY_ANGLE_DEG,
+    camera_stack: CameraStack | None = None,
 ) -> Ellipsoid:
     """Closed-form ellipsoid (metres) from one ellipse per camera, ``ellipses`` (N, 5) in pixels/radians.
 
@@ -290,5 +349,5 @@ def initialize_ellipsoid(
     every camera.
     """
     return initialize_ellipsoid_detailed(
-        cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg
+        cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg, camera_stack=camera_stack
     ).ellipsoid

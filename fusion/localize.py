@@ -22,8 +22,8 @@ refines all of them with GTSAM. Writes to ``--out`` (default ``localize_out/``):
   and ``fruit_sizes.png``, a histogram of the sizes;
 - ``ellipsoids.ply`` (one mesh, a colour per object);
 - ``recording.rrd`` (or ``--rrd FILE``): the Rerun recording; ``--spawn`` also
-  opens the native viewer, ``--serve`` serves the web viewer on localhost and
-  waits until interrupted.
+  opens the native viewer, ``--serve`` serves the web viewer on 127.0.0.1 only
+  (free ports; the URL is printed) until interrupted (:mod:`fusion.viewer`).
 
 Exit status: 0 done (also when little could be localized: a warning, and the
 reasons in ``unlocalized``), 2 bad input (a one-line message naming the file,
@@ -37,19 +37,18 @@ import argparse
 import os
 import sys
 import time
-import traceback
-import urllib.parse
 from pathlib import Path
 
 import numpy as np
 
-from quadric_slam.camera import Camera, undistort_image
-from quadric_slam.errors import InputError, positive_float
+from quadric_slam.camera import Camera
+from quadric_slam.errors import InputError, check_output_dir, check_output_file, positive_float, report_internal_error
 from quadric_slam.scene_io import (
     Detection,
     atomic_write_json,
     atomic_write_text,
     check_detections_match_poses,
+    file_sha256,
     image_path,
     load_detections,
     load_ellipsoids,
@@ -58,8 +57,9 @@ from quadric_slam.scene_io import (
     save_detections,
 )
 
+from .viewer import check_viewer, open_viewer
+
 DEFAULT_OUT = "localize_out"
-WEB_VIEWER_PORT = 9090  # --serve: the web viewer's HTTP port; its gRPC data server listens on 127.0.0.1:9876
 PROG = "localize"
 
 
@@ -101,11 +101,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
     viewer = p.add_mutually_exclusive_group()
-    viewer.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer")
-    viewer.add_argument("--serve", action="store_true", help="also serve the Rerun web viewer on localhost (Ctrl-C ends)")
+    viewer.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer on the recording "
+                        "(needs a display, DISPLAY or WAYLAND_DISPLAY: checked before any work)")
+    viewer.add_argument("--serve", action="store_true", help="also serve the Rerun web viewer on 127.0.0.1 only, on free "
+                        "ports; prints the URL; Ctrl-C ends")
     p.add_argument("--refine-poses", action="store_true", help="refine the camera poses too (priors at the input poses)")
     p.add_argument("--min-views", type=int, default=2, help="objects seen in fewer views are not localized (default 2, at least 2)")
     p.add_argument("--no-sigma", action="store_true", help="ignore the detections' sigma (1 px for every ellipse parameter)")
+    from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, shape_prior_arg
+
+    p.add_argument("--shape-prior", type=shape_prior_arg, default=DEFAULT_SHAPE_PRIOR, metavar="PRIOR",
+                   help="weak prior on each object's log-radii, for objects the views leave ill-posed (narrow baseline, "
+                        "two views): 'fruit' (default: 4 cm, size sigma 0.7, shape sigma 0.3, plausible up to 3:1), "
+                        "'off', a radius in metres, or key=value pairs over the fruit default "
+                        "(radius, size_sigma, shape_sigma, max_aspect), e.g. 'radius=0.05,max_aspect=2'")
+    p.add_argument("--shape-prior-mode", choices=SHAPE_PRIOR_MODES, default="auto",
+                   help="'auto' (default): the prior only on two-view objects and on objects whose free solution is "
+                        "implausible; 'always': on every object (a small bias where the views fix the shape)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
@@ -115,23 +127,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_images(views_dir: Path, cameras: dict[str, Camera], poses_file: str) -> dict[str, np.ndarray]:
     """Decode every view's image (RGB uint8), check its size against the poses (InputError otherwise) and
-    undistort it when its camera has lens distortion (the pipeline works on the pinhole image)."""
-    import cv2
+    undistort it when its camera has lens distortion (the pipeline works on the pinhole image). An image
+    whose real path (links resolved) leaves the views folder is refused."""
+    from detector.image_io import read_image_rgb, undistort_image
 
+    root = views_dir.resolve()
     images = {}
     for i, (name, cam) in enumerate(cameras.items()):
         path = image_path(views_dir, name)
         if not path.is_file():
             raise InputError(poses_file, f"views[{i}]", "image", f"{name!r} does not exist in {views_dir}")
-        data = np.fromfile(path, dtype=np.uint8)
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-        if img is None:
-            raise InputError(str(path), None, None, "cannot be decoded as an image")
+        if not path.resolve().is_relative_to(root):
+            raise InputError(poses_file, f"views[{i}]", "image", f"{name!r} links to {str(path.resolve())!r}, "
+                             f"outside the views folder {str(views_dir)!r}")
+        img = read_image_rgb(path)
         h, w = img.shape[:2]
         if (w, h) != (cam.width, cam.height):
             raise InputError(poses_file, f"views[{i}]", "width/height",
                              f"{name!r} is {w}x{h} pixels, the poses say {cam.width}x{cam.height}")
-        images[name] = undistort_image(np.ascontiguousarray(img[:, :, ::-1]), cam)
+        images[name] = undistort_image(img, cam)
     return images
 
 
@@ -151,19 +165,20 @@ def check_object_ids(detections: dict[str, list[Detection]], file: str) -> None:
 
 
 def check_out_dir(out: Path, rrd: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise InputError(str(out), None, None, "--out exists and is not a folder")
-    if rrd.exists() and rrd.is_dir():
-        raise InputError(str(rrd), None, None, "--rrd names a folder")
+    """``--out`` a writable folder (or one that can be made) and ``--rrd`` a writable file, directly in
+    ``--out`` when inside it: checked before any work."""
+    check_output_dir(out, "--out")
+    check_output_dir(Path(os.path.abspath(out)).parent, "--out")  # the staging folder sits beside --out
+    check_output_file(str(rrd), "--rrd")
+    rel = _inside(rrd, out)
+    if rel is None and Path(os.path.abspath(rrd)).is_relative_to(os.path.abspath(out)):
+        raise InputError(str(rrd), None, None, "--rrd inside --out must be directly in it (or outside it)")
 
 
-def prediction_to_detections(pred: dict) -> list[Detection]:
-    """One image's ``EllipseDetector.predict`` output as :class:`Detection` records (score order kept)."""
-    sig = pred.get("sigmas")
-    return [Detection(ellipse=np.asarray(pred["ellipses"][k], float), score=float(pred["scores"][k]),
-                      visible_box=np.asarray(pred["visible_boxes"][k], float),
-                      sigma=None if sig is None else np.asarray(sig[k], float))
-            for k in range(len(pred["ellipses"]))]
+def _inside(path: Path, folder: Path) -> str | None:
+    """``path``'s name when it lies directly in ``folder``, else None."""
+    p = Path(os.path.abspath(path))
+    return p.name if p.parent == Path(os.path.abspath(folder)) else None
 
 
 #: detections of the shipped detector below this score are not fused. Chosen on the validation scenes
@@ -179,6 +194,8 @@ def detect_images(detector, images: dict[str, np.ndarray], progress: bool = Fals
     ``fruit_px`` set the working scale (native-scale models; default: automatic per image);
     detections scoring below ``score_thresh`` are dropped (None: the model's own threshold)."""
     from tqdm import tqdm
+
+    from detector.records import prediction_to_detections
 
     return {name: prediction_to_detections(detector.predict([images[name]], scale=scale, fruit_px=fruit_px,
                                                             score_thresh=score_thresh)[0])
@@ -196,9 +213,10 @@ def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: b
 # ----------------------------------------------------------------------------- outputs
 
 
-def ellipsoids_document(result, refine_poses: bool, units: str = "m") -> dict:
+def ellipsoids_document(result, refine_poses: bool, units: str = "m", detections_sha256: str | None = None) -> dict:
     """The ellipsoids.json object (DESIGN.md format plus ``unlocalized`` and, with --refine-poses, camera poses);
-    ``units`` is ``"m"``, or ``"model"`` for scale-free poses given no scale (lengths in the poses' units)."""
+    ``units`` is ``"m"``, or ``"model"`` for scale-free poses given no scale (lengths in the poses' units);
+    ``detections_sha256``: the SHA-256 of the detections.json its ``[image, index]`` references point into."""
     items = []
     for o in result.objects:
         e = o.ellipsoid
@@ -207,7 +225,7 @@ def ellipsoids_document(result, refine_poses: bool, units: str = "m") -> dict:
         if o.covariance is not None:
             item["covariance"] = np.asarray(o.covariance, float)
         items.append(item)
-    doc = {"units": units, "ellipsoids": items,
+    doc = {"units": units, **({"detections_sha256": detections_sha256} if detections_sha256 else {}), "ellipsoids": items,
            "unlocalized": [{"detections": [[n, int(k)] for n, k in u.detections], "reason": u.reason} for u in result.unlocalized]}
     if refine_poses:
         doc["camera_to_world"] = {n: np.asarray(m, float) for n, m in result.camera_to_world.items()}
@@ -223,10 +241,17 @@ def _gt_labels(report: dict) -> tuple[dict[int, str], dict[int, str]]:
     return est, gt
 
 
-def write_recording(path: Path, cameras, images, detections, result, gt_records, report, spawn: bool, serve: bool) -> None:
-    """The Rerun recording, saved to a temporary file and renamed (plus the viewer sinks when asked)."""
-    import rerun as rr
+def recording_markdown(report_text: str) -> str:
+    """``report.md``'s text for the recording's fruit table: without the image link (the plot is a file beside it)."""
+    return "\n".join(ln for ln in report_text.splitlines() if not ln.startswith("![")) + "\n"
 
+
+def write_recording(path: Path, cameras, images, detections, result, gt_records, report, report_text: str) -> None:
+    """The Rerun recording (:mod:`quadric_slam.rerun_log`), saved to a temporary file and renamed.
+
+    2D ellipses take their object's colour (grey: no object), the fruit table ``report_text`` is logged
+    as markdown; ``--spawn`` / ``--serve`` open the finished file afterwards (:mod:`fusion.viewer`).
+    """
     from quadric_slam import rerun_log
 
     names = list(cameras)
@@ -237,46 +262,29 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
 
         target = triangulate_rays(np.stack([c.center for c in cameras.values()])[None],
                                   np.stack([c.camera_to_world[:3, 2] for c in cameras.values()])[None])[0]
-    bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target))
+    bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target), report=True)
     rec = rerun_log.new_recording()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    sinks = [rr.FileSink(str(tmp))]
-    if spawn:
-        rr.spawn(connect=False)
-        sinks.append(rr.GrpcSink())
-    server = None
-    if serve:
-        server = rr.GrpcServerSink(bind_ip="127.0.0.1")
-        sinks.append(server)
-    rec.set_sinks(*sinks, default_blueprint=bp)
-    est_labels, gt_labels = _gt_labels(report) if report else ({}, {})
+    rec.save(str(tmp), default_blueprint=bp)
+    _, gt_labels = _gt_labels(report) if report else ({}, {})
     cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world)) for n, c in cameras.items()}
+    ids = rerun_log.detection_object_ids({n: len(ds) for n, ds in detections.items()},
+                                         {o.id: o.detections for o in result.objects})
     try:
         rerun_log.log_scene(
             rec, cams, images,
             {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds]) for n, ds in detections.items()},
             estimates=[o.ellipsoid for o in result.objects], estimate_ids=[o.id for o in result.objects],
-            estimate_labels=[est_labels.get(o.id, f"#{o.id}") for o in result.objects],
             ground_truth=[r.ellipsoid for r in gt_records] if gt_records else (),
             ground_truth_ids=[r.id for r in gt_records] if gt_records else (),
             ground_truth_labels=[gt_labels.get(r.id, f"GT {r.id}") for r in gt_records] if gt_records else None,
+            detection_ids=ids, report_markdown=recording_markdown(report_text),
         )
         rec.flush()
-        if server is not None:
-            rr.serve_web_viewer(web_port=WEB_VIEWER_PORT, open_browser=False, connect_to=server.uri)
-            url = f"http://localhost:{WEB_VIEWER_PORT}/?url={urllib.parse.quote(server.uri, safe='')}"
-            print(f"{PROG}: web viewer at {url} (Ctrl-C to stop)", file=sys.stderr)
     finally:
-        if server is None:
-            rec.disconnect()
+        rec.disconnect()
     os.replace(tmp, path)
-    if server is not None:
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            rec.disconnect()
 
 
 UNITS_WARNING = ("The poses have no metric scale (a COLMAP model): lengths are in the model's units, not metres "
@@ -298,6 +306,7 @@ def _rescale_to_fruit_diameter(result, cameras, diameter_m: float, fuse):
 
 
 def run(args: argparse.Namespace) -> int:
+    check_viewer(args.spawn, args.serve)  # before any work: --spawn / --serve can show the result
     progress = not args.quiet
     views_dir = Path(args.views)
     out = Path(args.out)
@@ -333,7 +342,8 @@ def run(args: argparse.Namespace) -> int:
 
     def fuse(cams):
         return localize_detections(cams, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
-                                   refine_poses=args.refine_poses, progress=progress)
+                                   refine_poses=args.refine_poses, shape_prior=args.shape_prior,
+                                   shape_prior_mode=args.shape_prior_mode, progress=progress)
 
     t0 = time.perf_counter()
     result = fuse(cameras)
@@ -350,26 +360,34 @@ def run(args: argparse.Namespace) -> int:
         report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                               [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
 
-    # 3. write (each file atomically)
+    # 3. write: every output staged beside --out, then the set moved into place in one step
     from quadric_slam.mesh_export import export_ellipsoids
     from quadric_slam.rerun_log import object_colors
 
-    out.mkdir(parents=True, exist_ok=True)
-    save_detections(out / "detections.json", detections)
-    atomic_write_json(out / "ellipsoids.json", ellipsoids_document(result, args.refine_poses, "m" if metric else "model"))
     from .fruit_table import fruit_csv, fruit_rows, summary_markdown, write_plot
+    from .output_set import staged_output
 
     rows = fruit_rows(result.objects, detections, report)
     n_unloc = sum(len(u.detections) for u in result.unlocalized)
     text = summary_markdown(rows, n_unloc, units_note)
     if report is not None:
-        atomic_write_json(out / "report.json", report)
         text += "\n" + report_markdown(report, title="Errors against the ground truth").replace("# ", "## ", 1)
-    atomic_write_text(out / "report.md", text)
-    atomic_write_text(out / "fruit.csv", fruit_csv(rows, report is not None))
-    write_plot(out / "fruit_sizes.png", rows)
-    export_ellipsoids(out / "ellipsoids.ply", [o.ellipsoid for o in result.objects], object_colors([o.id for o in result.objects]))
-    write_recording(rrd, cameras, images, detections, result, gt_records, report, args.spawn, args.serve)
+    with staged_output(out) as staged:
+        d = staged.dir
+        save_detections(d / "detections.json", detections)
+        doc = ellipsoids_document(result, args.refine_poses, "m" if metric else "model",
+                                  detections_sha256=file_sha256(d / "detections.json"))
+        atomic_write_json(d / "ellipsoids.json", doc)
+        if report is not None:
+            atomic_write_json(d / "report.json", report)
+        atomic_write_text(d / "report.md", text)
+        atomic_write_text(d / "fruit.csv", fruit_csv(rows, report is not None))
+        write_plot(d / "fruit_sizes.png", rows)
+        export_ellipsoids(d / "ellipsoids.ply", [o.ellipsoid for o in result.objects],
+                          object_colors([o.id for o in result.objects]))
+        inside = _inside(rrd, out)
+        write_recording(d / inside if inside else staged.outside(rrd), cameras, images, detections, result,
+                        gt_records, report, text)
 
     for w in result.warnings:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
@@ -381,10 +399,29 @@ def run(args: argparse.Namespace) -> int:
             msg += (f"; mean errors {m['position_error_cm'] if m['position_error_cm'] is not None else float('nan'):.2f} cm, "
                     f"{m['size_error_percent'] if m['size_error_percent'] is not None else float('nan'):.2f} %")
         print(msg, file=sys.stderr)
+    open_viewer(rrd, args.spawn, args.serve, PROG)
     return 0
 
 
+def _terminate(signum, frame):  # SIGTERM ends the run like Ctrl-C: staged outputs are cleaned up
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread: leave SIGTERM alone
+        previous = None
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -397,11 +434,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
-        return 1
-    except Exception:  # a fault of our own: say so, with the traceback
-        print(f"{PROG}: internal error (please report):", file=sys.stderr)
-        traceback.print_exc()
-        return 1
+        return 130
+    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
+        return report_internal_error(PROG, exc)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,21 @@
    ``refine_poses`` one joint graph of all objects and the camera poses; with
    fixed poses the objects are independent and are refined in batches of
    ``REFINE_BATCH_OBJECTS`` (same optimum, cost linear in the number of objects).
+4. the shape prior (:class:`quadric_slam.graph.ShapePrior`, default: fruit).
+   ``shape_prior_mode="auto"`` (default) puts it on objects seen in two views
+   (whose ellipsoid the views fix only up to a one-parameter family) and, after
+   the first solve, re-solves with it every object whose free solution is not
+   plausible (radius ratio above ``ShapePrior.max_aspect``, or no longer
+   projecting): a narrow baseline leaves the radius along the viewing direction
+   almost free, and noise would flatten it into a disc. Objects the views fix
+   keep their free (unbiased) solution, so exact ellipses stay exact.
+   ``"always"`` puts the prior on every object; ``shape_prior=None`` turns it off.
+   Measured (``scripts/eval_fusion.py --shape-prior-mode always``,
+   ``results/fusion/prior_always.md``): with exact ellipses ``"always"`` costs a
+   bias (wide views: 0.7-0.8 % size, 0.02-0.03 mm; narrow: 2-3 % size) that
+   ``"auto"`` does not have (0.0000); with 1 px noise it helps (size error,
+   wide 3.59 -> 3.40 % and 2.76 -> 2.67 %, narrow 12.4 -> 5.8 % and 7.5 -> 4.6 %),
+   so ``"always"`` suits noisy detections of objects whose size the prior knows.
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.
@@ -26,15 +41,24 @@ from tqdm import tqdm
 from quadric_slam.camera import Camera
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.errors import GeometryError
-from quadric_slam.graph import EllipseObservation, refine_ellipsoids
+from quadric_slam.graph import EllipseObservation, ShapePrior, refine_ellipsoids
 from quadric_slam.scene_io import Detection
 
-from .association import AssociationConfig, associate
-from .initialization import initialize_ellipsoid
+from .association import AssociationConfig, associate, weak_detections
+from .initialization import CameraStack, initialize_ellipsoid
+from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, parse_shape_prior, shape_prior_arg  # noqa: F401
 
 REFINE_BATCH_OBJECTS = 32  # objects per GTSAM graph when the camera poses are fixed
+# Levenberg-Marquardt stops when an iteration lowers the error by less than this fraction. Near the
+# optimum (where the closed form starts with noisy detections) GTSAM's 1e-6 spent 7 iterations for
+# no change a user could see: on 3 factory scenes (10 views, 1 px noise) 1e-5 gives position 1.3636
+# vs 1.3637 mm and size 2.718 vs 2.717 % in 30 % less time (1e-4: 2.715 % but 13.2 vs 12.5 % size on
+# narrow-baseline fruit). Exact detections converge quadratically to zero error (the absolute
+# tolerance), unaffected.
+REFINE_RELATIVE_TOL = 1e-5
 MAX_ACCEPTED_RMS_PX = 1e6
-MAX_ASPECT = 8.0  # largest / smallest radius of a plausible object (fruit, cups: well under 3)  # an object whose refined ellipsoid no longer projects (rms inf/nan) is not reported
+MAX_ASPECT = 8.0  # largest / smallest radius of a plausible object (fruit, cups: well under 3)
+
 
 
 @dataclass
@@ -78,6 +102,8 @@ def localize_detections(
     compute_covariance: bool = True,
     association: AssociationConfig | None = None,
     max_aspect: float = MAX_ASPECT,
+    shape_prior: ShapePrior | None = DEFAULT_SHAPE_PRIOR,
+    shape_prior_mode: str = "auto",
     progress: bool = False,
 ) -> LocalizationResult:
     """Locate the objects seen in ``detections`` (image name -> detections) by ``cameras`` (image name -> Camera).
@@ -90,9 +116,12 @@ def localize_detections(
     for every ellipse parameter). Images with no entry in ``detections`` count as
     views with no detections. A detection view not in ``cameras`` raises ``KeyError``
     (the command checks this as bad input first).
+    ``shape_prior`` / ``shape_prior_mode``: see the module docstring (step 4).
     """
     if min_views < 2:
         raise ValueError(f"min_views must be at least 2, got {min_views}")
+    if shape_prior_mode not in SHAPE_PRIOR_MODES:
+        raise ValueError(f"shape_prior_mode must be one of {SHAPE_PRIOR_MODES}, got {shape_prior_mode!r}")
     for name in detections:
         if name not in cameras:
             raise KeyError(f"detections name image {name!r}, which has no camera")
@@ -108,7 +137,9 @@ def localize_detections(
         return result
 
     config = association or AssociationConfig()
-    assoc = associate(cams, ellipses, ids if any((i >= 0).any() for i in ids) else None, config, progress=progress)
+    weak = [_weak_flags(ds, e, config) for ds, e in zip(dets, ellipses)]
+    assoc = associate(cams, ellipses, ids if any((i >= 0).any() for i in ids) else None, config, progress=progress,
+                      weak=weak)
 
     # unassigned detections, grouped by reason
     by_reason: dict[str, list[tuple[str, int]]] = {}
@@ -117,6 +148,7 @@ def localize_detections(
     result.unlocalized.extend(Unlocalized(refs, reason) for reason, refs in by_reason.items())
 
     # closed-form initialisation per object
+    stack = CameraStack.of(cams)
     initial: list[Ellipsoid] = []
     kept: list[int] = []
     taken_ids = {i for i in assoc.track_ids if i is not None}
@@ -128,11 +160,14 @@ def localize_detections(
             result.unlocalized.append(Unlocalized(refs, f"seen in {len(track)} view(s), fewer than --min-views {min_views}"))
             continue
         views_sorted = sorted(track)
-        try:
-            e = initialize_ellipsoid([cams[v] for v in views_sorted], np.stack([ellipses[v][track[v]] for v in views_sorted]))
-        except GeometryError as exc:
-            result.unlocalized.append(Unlocalized(refs, f"initialisation failed: {exc}"))
-            continue
+        e = assoc.ellipsoids[ti] if ti < len(assoc.ellipsoids) else None  # the verification's fit, same solve
+        if e is None:
+            try:
+                e = initialize_ellipsoid([cams[v] for v in views_sorted], np.stack([ellipses[v][track[v]] for v in views_sorted]),
+                                         camera_stack=stack.take(views_sorted))
+            except GeometryError as exc:
+                result.unlocalized.append(Unlocalized(refs, f"initialisation failed: {exc}"))
+                continue
         initial.append(e)
         kept.append(ti)
         oid = assoc.track_ids[ti]
@@ -161,13 +196,27 @@ def localize_detections(
     batch = len(initial) if refine_poses else REFINE_BATCH_OBJECTS
     refined_e, refined_cov, refined_rms = [], [], []
     starts = range(0, len(initial), batch)
+    solve = dict(refine_poses=refine_poses, default_sigma_px=default_sigma_px, compute_covariance=compute_covariance,
+                 relative_error_tol=REFINE_RELATIVE_TOL)
     for start in tqdm(starts, desc="refining", unit="batch", file=sys.stderr, disable=not progress or len(starts) < 2):
-        part = refine_ellipsoids(initial[start:start + batch], observations[start:start + batch], dict(cameras),
-                                 refine_poses=refine_poses, default_sigma_px=default_sigma_px,
-                                 compute_covariance=compute_covariance)
-        refined_e += part.ellipsoids
-        refined_cov += part.covariances
-        refined_rms += part.reprojection_rms_px
+        init_b, obs_b = initial[start:start + batch], observations[start:start + batch]
+        flags = _first_pass_prior_flags(obs_b, shape_prior, shape_prior_mode)
+        part = refine_ellipsoids(init_b, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags, **solve)
+        redo = sorted(_needs_prior(part, flags, shape_prior))
+        ell_b, cov_b, rms_b = list(part.ellipsoids), list(part.covariances), list(part.reprojection_rms_px)
+        if redo and refine_poses:  # one joint graph: solve it again with the prior on the redone objects too
+            flags = [f or i in redo for i, f in enumerate(flags)]
+            start_e = [_plausible_start(init_b[i], shape_prior) if i in redo else ell_b[i] for i in range(len(init_b))]
+            part = refine_ellipsoids(start_e, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags, **solve)
+            ell_b, cov_b, rms_b = list(part.ellipsoids), list(part.covariances), list(part.reprojection_rms_px)
+        elif redo:  # independent objects: re-solve only those
+            again = refine_ellipsoids([_plausible_start(init_b[i], shape_prior) for i in redo], [obs_b[i] for i in redo],
+                                      dict(cameras), shape_prior=shape_prior, **solve)
+            for k, i in enumerate(redo):
+                ell_b[i], cov_b[i], rms_b[i] = again.ellipsoids[k], again.covariances[k], again.reprojection_rms_px[k]
+        refined_e += ell_b
+        refined_cov += cov_b
+        refined_rms += rms_b
         if refine_poses:
             result.camera_to_world.update({k: np.asarray(v, float) for k, v in part.camera_to_world.items()})
     for k, ti in enumerate(kept):
@@ -190,3 +239,38 @@ def localize_detections(
     if n_un:
         result.warnings.append(f"{n_un} of {result.n_detections} detections could not be localized (see 'unlocalized')")
     return result
+
+
+def _first_pass_prior_flags(observations: list[list[EllipseObservation]], prior: ShapePrior | None, mode: str) -> list[bool]:
+    """Which objects carry the shape prior in the first solve: all (``"always"``), or those seen in two views."""
+    if prior is None:
+        return [False] * len(observations)
+    if mode == "always":
+        return [True] * len(observations)
+    return [len(obs) <= 2 for obs in observations]
+
+
+def _needs_prior(part, flags: list[bool], prior: ShapePrior | None) -> set[int]:
+    """Objects solved without the prior whose solution is implausible (``prior.plausible``) or no longer projects."""
+    if prior is None:
+        return set()
+    return {i for i, (e, rms, f) in enumerate(zip(part.ellipsoids, part.reprojection_rms_px, flags))
+            if not f and (not prior.plausible(e.radii) or not np.isfinite(rms))}
+
+
+def _plausible_start(e: Ellipsoid, prior: ShapePrior) -> Ellipsoid:
+    """``e`` itself if its radii are plausible, else a sphere at its centre with its geometric-mean radius
+    (clamped to the prior's 2-sigma size range): the start of a re-solve with the shape prior."""
+    if prior.plausible(e.radii):
+        return e
+    r = np.asarray(e.radii, float)
+    g = float(np.exp(np.mean(np.log(np.maximum(r, 1e-12)))))
+    lo, hi = prior.radius_m * np.exp(-2 * prior.size_sigma), prior.radius_m * np.exp(2 * prior.size_sigma)
+    return Ellipsoid(e.center, np.full(3, float(np.clip(g, lo, hi))), np.eye(3))
+
+
+def _weak_flags(dets: Sequence[Detection], ellipses: np.ndarray, config: AssociationConfig) -> np.ndarray:
+    """Weak flags of one view's detections (:func:`fusion.association.weak_detections`; no score / sigma: not weak)."""
+    scores = np.array([np.nan if d.score is None else float(d.score) for d in dets], float)
+    sigmas = np.array([np.full(5, np.nan) if d.sigma is None else np.asarray(d.sigma, float) for d in dets], float).reshape(-1, 5)
+    return weak_detections(scores, sigmas, ellipses, config)

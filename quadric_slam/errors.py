@@ -59,7 +59,6 @@ def report_internal_error(prog: str, exc: BaseException) -> int:
 def check_output_file(path: str, flag: str) -> None:
     """InputError unless ``path`` can be written as a file: not a folder, its folder exists (or can be
     made below an existing writable folder) and is writable. Run before any work starts."""
-    import os
     from pathlib import Path
 
     p = Path(path)

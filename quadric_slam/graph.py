@@ -14,6 +14,20 @@ radii): two views fix a quadric only up to a one-parameter family, so without it
 singular (LM would wander along the family and Marginals would fail). Objects with more detections get
 no prior, so exact data gives the exact ellipsoid. Set ``radii_prior_max_detections`` high to put the
 prior on every object (it then biases an exact 3+-view solution by ~1e-6 m at sigma 1).
+
+**Shape prior** (:class:`ShapePrior`, ``shape_prior=`` / ``shape_prior_objects=``): a Gaussian on the
+log-radii ``s = log(radii)`` toward a plausible size and shape, replacing the prior above on the
+objects it is put on. With ``m = mean(s)`` (the log of the geometric-mean radius) and ``d = s - m 1``
+(the shape: ``d = 0`` is a sphere, ``exp(d_i - d_j)`` the axis ratios)::
+
+    m ~ N(log(radius_m), size_sigma^2),   d ~ N(0, shape_sigma^2 (I - 1 1^T / 3))
+
+i.e. ``s ~ N(log(radius_m) 1, Sigma)`` with ``Sigma`` in :meth:`ShapePrior.covariance`. It does not depend on the order of the axes (the variable's radii are
+unsorted) and is one ``gtsam.PriorFactorVector`` (linear, exact Jacobian: the identity). Its job is
+the objects the views leave ill-posed (a narrow baseline leaves the radius along the viewing direction
+almost free, and noise then drives it to zero, a disc): the prior keeps such an ellipsoid near a
+plausible shape and the marginal covariance then shows the larger uncertainty. On well-posed objects
+it costs a bias of about ``H^-1 Sigma^-1 (s - mu)`` (``H`` the data's information on ``s``).
 """
 from __future__ import annotations
 
@@ -25,6 +39,7 @@ import numpy as np
 
 from .camera import Camera
 from .ellipsoid import Ellipsoid
+from .shape_prior import ShapePrior
 from .quadric_factor import (
     ellipse_residual,
     make_noise_model,
@@ -141,6 +156,8 @@ def refine_ellipsoids(
     max_iterations: int = 100,
     log_radii_prior_sigma: float | None = 1.0,
     radii_prior_max_detections: int = 2,
+    shape_prior: ShapePrior | None = None,
+    shape_prior_objects: list[bool] | None = None,
     relative_error_tol: float = 1e-6,
     absolute_error_tol: float = 1e-12,
 ) -> RefinementResult:
@@ -151,6 +168,8 @@ def refine_ellipsoids(
     ``pose_prior_sigmas = (rotation rad, translation m)`` of each camera's pose prior (only used with
     ``refine_poses``). ``log_radii_prior_sigma`` (None: never) is the weak prior described in the
     module docstring, put on objects with at most ``radii_prior_max_detections`` detections.
+    ``shape_prior`` (:class:`ShapePrior`) goes on the objects flagged in ``shape_prior_objects``
+    (default: every object), replacing the initial-value prior there.
     ``relative_error_tol`` / ``absolute_error_tol`` / ``max_iterations`` stop Levenberg-Marquardt.
     An object with no detections is returned unchanged (covariance None, rms nan). A detection whose
     ellipsoid does not project (behind / around its camera) costs a large constant during the solve.
@@ -158,6 +177,8 @@ def refine_ellipsoids(
     """
     if len(initial) != len(observations):
         raise ValueError(f"{len(initial)} initial ellipsoids but {len(observations)} observation lists")
+    if shape_prior_objects is not None and len(shape_prior_objects) != len(initial):
+        raise ValueError(f"{len(initial)} initial ellipsoids but {len(shape_prior_objects)} shape_prior_objects flags")
     for obs in observations:
         for o in obs:
             if o.view not in cameras:
@@ -185,7 +206,9 @@ def refine_ellipsoids(
         values.insert(_pose_key(i), _pose3(t))
         log_r = np.log(np.asarray(e.radii, float))
         values.insert(_radii_key(i), log_r)
-        if log_radii_prior_sigma is not None and len(observations[i]) <= radii_prior_max_detections:
+        if shape_prior is not None and (shape_prior_objects is None or shape_prior_objects[i]):
+            graph.add(shape_prior.factor(_radii_key(i)))
+        elif log_radii_prior_sigma is not None and len(observations[i]) <= radii_prior_max_detections:
             graph.add(
                 gtsam.PriorFactorVector(
                     _radii_key(i), log_r, gtsam.noiseModel.Isotropic.Sigma(3, float(log_radii_prior_sigma))
@@ -212,9 +235,9 @@ def refine_ellipsoids(
     params.setRelativeErrorTol(relative_error_tol)
     params.setAbsoluteErrorTol(absolute_error_tol)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    initial_error = float(graph.error(values))
+    initial_error = float(optimizer.error())  # the optimizer has evaluated the start already: no extra pass
     result = optimizer.optimize()
-    final_error = float(graph.error(result))
+    final_error = float(optimizer.error())
 
     camera_to_world = {v: np.array(c.camera_to_world) for v, c in cameras.items()}
     refined_cameras = dict(cameras)

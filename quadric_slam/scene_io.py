@@ -708,6 +708,37 @@ def check_ellipsoid_references(
                                  f"[{name!r}, {idx}] is not a detection of the detections file")
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, as hex (``ellipsoids.json``'s ``detections_sha256``)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_detections_hash(ellipsoids_path: str | os.PathLike, detections_path: str | os.PathLike) -> None:
+    """InputError unless ``detections_path`` is the detections.json that ``ellipsoids_path`` was built from:
+    its ``detections_sha256`` must match the file's SHA-256 (a file without the field is not checked:
+    ellipsoids written by hand, or before the field existed)."""
+    file = str(ellipsoids_path)
+    data = _read_json_object(ellipsoids_path)
+    want = data.get("detections_sha256")
+    if want is None:
+        return
+    if not isinstance(want, str) or len(want) != 64:
+        raise InputError(file, None, "detections_sha256", "must be a SHA-256 hex digest (64 characters)")
+    try:
+        have = file_sha256(detections_path)
+    except OSError as exc:
+        raise InputError(str(detections_path), None, None, f"cannot be read ({exc.strerror or exc})") from None
+    if have != want:
+        raise InputError(file, None, "detections_sha256", f"{str(detections_path)!r} is not the detections file these "
+                         "ellipsoids were built from (its SHA-256 differs): its [image, index] references would be wrong")
+
+
 def save_ellipsoids(path: str | os.PathLike, records: Iterable[EllipsoidRecord]) -> None:
     """Write ``gt.json`` / ``ellipsoids.json`` (``units: "m"``); extras only where set."""
     items = []

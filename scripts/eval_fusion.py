@@ -2,7 +2,8 @@
 
 Usage::
 
-    .venv/bin/python scripts/eval_fusion.py [--data data/fruit] [--scenes 10] [--out results/fusion_eval]
+    .venv/bin/python scripts/eval_fusion.py [--data data/fruit] [--scenes 10] [--narrow-scenes 12]
+        [--shape-prior-mode auto|always|off] [--only PREFIXES] [--out results/fusion_eval]
 
 (a) **Exact ellipses, 3 views**: for each scene of ``DATA/scenes3d_3view/setting_XX``
     (the fruit renderer's poses and ground truth), the detections are the exact
@@ -18,6 +19,12 @@ Without the fruit data (or with ``--synthetic``), and in addition as a dense-clu
 check, the same runs use ``tests/fusion/scene_factory.py`` scenes (40 touching
 objects, 640 x 480). The pipeline runs through its Python API
 (:func:`fusion.pipeline.localize_detections`), the same code as ``localize``.
+
+**Narrow baseline** (``(n...)`` sets, ``--narrow-scenes`` scenes each, 12 by default): scenes of
+``tests/fusion/scene_factory.py`` with the views inside a cone of 30-45 degrees (``cone_deg``, drawn
+per scene; the first two views at the cone's full angle), as a camera moving along an orchard row
+sees a cluster: touching fruit clusters (8-20 fruit of the fruit kinds, 128 x 128) and touching
+40-object clusters (640 x 480), each with exact ellipses in 3 views and noisy ones in 10 views.
 
 The 10-view sets also run with ``--min-views 3``: with only two views any two
 ellipses that pass the epipolar and size gates fit some ellipsoid, so pairs of
@@ -119,17 +126,28 @@ def seen_in_all(cameras: dict[str, Camera], truth: dict[str, np.ndarray], n_gt: 
     return [k for k in range(n_gt) if all((truth[n] == k).any() for n in cameras)]
 
 
-def run_scene(cameras, gt, kinds, gt_ids, rng, min_views: int = 2, **noise) -> dict:
+def seen_in_at_least(truth: dict[str, np.ndarray], n_gt: int, n_views: int) -> list[int]:
+    """GT indices detected (true detections) in at least ``n_views`` views."""
+    counts = np.zeros(n_gt, np.int64)
+    for t in truth.values():
+        counts[np.unique(t[t >= 0])] += 1
+    return [int(k) for k in np.flatnonzero(counts >= n_views)]
+
+
+def run_scene(cameras, gt, kinds, gt_ids, rng, min_views: int = 2, prior: dict | None = None, **noise) -> dict:
     dets, truth = simulate_detections(cameras, gt, rng, **noise)
     t0 = time.perf_counter()
-    res = localize_detections(cameras, dets, min_views=min_views)
+    res = localize_detections(cameras, dets, min_views=min_views, **(prior or {}))
     elapsed = time.perf_counter() - t0
     rep = build_report([o.ellipsoid for o in res.objects], [o.id for o in res.objects], gt, gt_ids, kinds)
     matched_gt = {r["gt_id"] for r in rep["objects"]}
     all_views = seen_in_all(cameras, truth, len(gt))
+    three = seen_in_at_least(truth, len(gt), 3)
     c, p, a = association_precision_recall(res, truth)
     return {"report": rep, "seen_in_all_views": len(all_views),
             "found_of_seen_in_all": sum(1 for k in all_views if gt_ids[k] in matched_gt),
+            "seen_in_3": len(three), "found_of_seen_in_3": sum(1 for k in three if gt_ids[k] in matched_gt),
+            "implausible": sum(len(u.detections) > 0 for u in res.unlocalized if u.reason.startswith("implausible")),
             "correct": c, "placed": p, "associable": a, "seconds": elapsed,
             "n_detections": sum(len(d) for d in dets.values())}
 
@@ -148,6 +166,25 @@ def factory_scenes(n: int, n_views: int, n_objects: int = 40):
         yield f"factory_{seed:02d}", sc.cameras, sc.ellipsoids, None, list(range(len(sc.ellipsoids)))
 
 
+def narrow_scenes(n: int, n_views: int, fruit: bool, seed0: int = 5000):
+    """Narrow-baseline scenes (views in a 30-45 deg cone): fruit clusters at 128 px, or 40 touching objects at 640 x 480.
+
+    The cone angle and, for fruit, the cluster size (8-20) are drawn per scene from ``seed0 + index``;
+    the 3- and 10-view sets of one index share the cluster.
+    """
+    for i in range(n):
+        rng = np.random.default_rng(seed0 + i)
+        cone = float(rng.uniform(30.0, 45.0))
+        if fruit:
+            sc = make_scene(seed0 + i, n_objects=int(rng.integers(8, 21)), n_views=n_views, width=128, height=128,
+                            cone_deg=cone, fruit=True)
+            kinds = sc.kinds
+        else:
+            sc = make_scene(seed0 + 100 + i, n_objects=40, n_views=n_views, width=640, height=480, cone_deg=cone)
+            kinds = None
+        yield f"narrow_{i:02d}", sc.cameras, sc.ellipsoids, kinds, list(range(len(sc.ellipsoids)))
+
+
 def summarise(name: str, runs: list[dict]) -> dict:
     rows = [r for run in runs for r in run["report"]["objects"]]
     rot = [r["rotation_error_deg"] for r in rows if r["rotation_error_deg"] is not None]
@@ -156,6 +193,9 @@ def summarise(name: str, runs: list[dict]) -> dict:
         "objects_gt": sum(r["report"]["n_ground_truth"] for r in runs),
         "seen_in_all_views": sum(r["seen_in_all_views"] for r in runs),
         "found_of_seen_in_all": sum(r["found_of_seen_in_all"] for r in runs),
+        "seen_in_3": sum(r["seen_in_3"] for r in runs),
+        "found_of_seen_in_3": sum(r["found_of_seen_in_3"] for r in runs),
+        "dropped_implausible": sum(r["implausible"] for r in runs),
         "matched": sum(r["report"]["n_matched"] for r in runs),
         "false_objects": sum(len(r["report"]["false_objects"]) for r in runs),
         "mean_position_error_mm": 10.0 * float(np.mean([r["position_error_cm"] for r in rows])) if rows else None,
@@ -194,11 +234,12 @@ def markdown(summaries: list[dict], sources: dict, command: str) -> str:
              "Pipeline: geometric cross-view association (no object_id, no appearance) -> closed-form dual-quadric "
              "initialisation -> joint GTSAM refinement (Huber, sigma 1 px), via `fusion.pipeline.localize_detections`.", "",
              "Data: " + "; ".join(f"{k}: {v}" for k, v in sources.items()) + ".", "",
-             "| set | scenes | det./scene | found (seen in all views) | matched / GT | false objects | assoc. precision | assoc. recall | "
-             "position (mm) | size (%) | rotation (deg) | s / scene |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| set | scenes | det./scene | found (seen in all views) | found (seen in >= 3 views) | dropped as implausible | "
+             "matched / GT | false objects | assoc. precision | assoc. recall | position (mm) | size (%) | rotation (deg) | s / scene |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         lines.append(f"| {s['set']} | {s['scenes']} | {s['detections_per_scene']:.0f} | {s['found_of_seen_in_all']} / {s['seen_in_all_views']} | "
+                     f"{s['found_of_seen_in_3']} / {s['seen_in_3']} | {s['dropped_implausible']} | "
                      f"{s['matched']} / {s['objects_gt']} | {s['false_objects']} | {s['association_precision']:.4f} | "
                      f"{s['association_recall']:.4f} | {_f(s['mean_position_error_mm'], '.4f')} | {_f(s['mean_size_error_percent'], '.4f')} | "
                      f"{_f(s['mean_rotation_error_deg'], '.4f')} | {s['seconds_per_scene']:.2f} |")
@@ -225,6 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic", action="store_true", help="use only the scene factory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "results" / "fusion_eval"))
+    p.add_argument("--narrow-scenes", type=int, default=12, help="scenes per narrow-baseline set (0: none)")
+    p.add_argument("--shape-prior-mode", choices=("auto", "always", "off"), default="auto",
+                   help="the pipeline's shape prior: 'auto' (default), 'always' (on every object: measures its cost), 'off'")
+    p.add_argument("--only", default=None,
+                   help="comma-separated set-name prefixes to run, e.g. '(n' for the narrow sets only (default: all)")
     args = p.parse_args(argv)
     data = Path(args.data)
     noisy = dict(noise_px=1.0, miss_rate=0.1, false_rate=0.1)
@@ -240,13 +286,26 @@ def main(argv: list[str] | None = None) -> int:
     plans.append(("(b') factory 10-view, 1 px + 10 % miss + 10 % FP", lambda: factory_scenes(args.scenes, 10), noisy))
     plans.append(("(b') same, --min-views 3", lambda: factory_scenes(args.scenes, 10), {**noisy, "min_views": 3}))
     sources["factory"] = f"tests/fusion/scene_factory.py, {args.scenes} scenes of 40 touching objects, 640x480"
+    nn = args.narrow_scenes
+    if nn > 0:
+        plans.append(("(n1) narrow fruit 3-view, exact", lambda: narrow_scenes(nn, 3, True), {}))
+        plans.append(("(n2) narrow fruit 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, True), noisy))
+        plans.append(("(n3) narrow touching 3-view, exact", lambda: narrow_scenes(nn, 3, False), {}))
+        plans.append(("(n4) narrow touching 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, False), noisy))
+        sources["narrow"] = (f"tests/fusion/scene_factory.py cone_cameras (30-45 deg cone), {nn} scenes per set: touching fruit "
+                             "clusters (8-20, fruit kinds, 128x128) and 40 touching objects (640x480)")
+    if args.only:
+        prefixes = [x.strip() for x in args.only.split(",") if x.strip()]
+        plans = [pl for pl in plans if any(pl[0].startswith(x) for x in prefixes)]
     summaries = []
     for name, scenes, noise in plans:
         rng = np.random.default_rng(args.seed)  # the same simulated detections for a set and its "same, ..." variant
-        runs = [run_scene(c, g, k, ids, rng, **noise) for _, c, g, k, ids in scenes()]
+        prior = {"shape_prior": None} if args.shape_prior_mode == "off" else {"shape_prior_mode": args.shape_prior_mode}
+        runs = [run_scene(c, g, k, ids, rng, prior=prior, **noise) for _, c, g, k, ids in scenes()]
         s = summarise(name, runs)
         summaries.append(s)
-        print(f"{name}: found {s['found_of_seen_in_all']}/{s['seen_in_all_views']}, precision {s['association_precision']:.4f}, "
+        print(f"{name}: found {s['found_of_seen_in_all']}/{s['seen_in_all_views']} (>=3 views {s['found_of_seen_in_3']}/{s['seen_in_3']}), "
+              f"false {s['false_objects']}, implausible {s['dropped_implausible']}, precision {s['association_precision']:.4f}, "
               f"recall {s['association_recall']:.4f}, position {_f(s['mean_position_error_mm'], '.4f')} mm, "
               f"size {_f(s['mean_size_error_percent'], '.4f')} %, rotation {_f(s['mean_rotation_error_deg'], '.4f')} deg", flush=True)
     command = ".venv/bin/python scripts/eval_fusion.py" + (" " + " ".join(argv) if argv else " " + " ".join(sys.argv[1:])).rstrip()

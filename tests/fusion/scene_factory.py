@@ -1,8 +1,11 @@
 """Synthetic geometric scenes for the fusion tests, the evaluation and the benchmark.
 
 A scene is a cluster of touching ellipsoids (fruit-like: radii 2-4 cm, aspect up
-to 1.5:1) and ``look_at`` cameras 0.3-1.5 m beyond the cluster's edge, all
-looking at the cluster. Detections are the exact image ellipses of the
+to 1.5:1; or, with ``fruit=True``, the fruit kinds of :mod:`eval.fruit_scenes`
+packed with zero gap) and ``look_at`` cameras 0.3-1.5 m beyond the cluster's
+edge, all looking at the cluster: spread around it (``ring_cameras``) or, with
+``cone_deg``, inside a narrow cone (``cone_cameras``: the narrow baseline of a
+camera moving along an orchard row). Detections are the exact image ellipses of the
 ellipsoids (``project_ellipsoids``), optionally with Gaussian pixel noise,
 missed detections and false positives. ``write_scene`` writes a scene folder
 (images, poses.json, detections.json, gt.json) with the project's writers.
@@ -28,6 +31,7 @@ class SyntheticScene:
     ellipsoids: list[Ellipsoid]
     ellipses: dict[str, np.ndarray] = field(default_factory=dict)
     truth: dict[str, np.ndarray] = field(default_factory=dict)
+    kinds: list[str] | None = None
 
     def detections(self, with_object_id: bool = False) -> dict[str, list[Detection]]:
         out = {}
@@ -105,18 +109,97 @@ def ring_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views:
     return cams
 
 
+def fruit_cluster(rng: np.random.Generator, n_objects: int, gap: float = 0.0) -> tuple[list[Ellipsoid], list[str]]:
+    """A touching cluster of ``n_objects`` fruit (kinds, radii and hanging rotations of :mod:`eval.fruit_scenes`).
+
+    Bounding spheres are ``gap`` m apart (0: touching); returns the ellipsoids (centred at the origin) and kinds.
+    """
+    from eval.fruit_scenes import KINDS, sample_radii, sample_rotation
+
+    primary = KINDS[int(rng.integers(len(KINDS)))]
+    kinds = [primary if rng.random() < 0.75 else KINDS[int(rng.integers(len(KINDS)))] for _ in range(n_objects)]
+    radii = [sample_radii(rng, k) for k in kinds]
+    rots = [sample_rotation(rng, k) for k in kinds]
+    bound = np.array([r.max() for r in radii])
+    centres = np.zeros((n_objects, 3))
+    for i in range(1, n_objects):
+        for _ in range(500):
+            k = int(rng.integers(i))
+            u = rng.normal(size=3)
+            u /= np.linalg.norm(u)
+            c = centres[k] + u * (bound[k] + bound[i] + gap)
+            if np.all(np.linalg.norm(centres[:i] - c, axis=1) >= bound[:i] + bound[i] + gap * 0.99 - 1e-9):
+                break
+        else:  # crowded: push the last try outward until it is clear
+            while np.any(np.linalg.norm(centres[:i] - c, axis=1) < bound[:i] + bound[i] + gap * 0.99 - 1e-9):
+                c = c + u * 0.25 * bound[i]
+        centres[i] = c
+    centres -= centres.mean(axis=0)
+    return [Ellipsoid(c, r, q) for c, r, q in zip(centres, radii, rots)], kinds
+
+
+def cone_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views: int, cone_deg: float = 45.0,
+                 width: int = 320, height: int = 240, fill: tuple[float, float] = (0.75, 1.05)) -> dict[str, Camera]:
+    """``n_views`` cameras whose directions from the cluster centre lie in a cone of full angle ``cone_deg`` (degrees).
+
+    The cone's axis is horizontal (random azimuth, elevation -15..15 deg); the first two views sit at
+    opposite ends of one diameter and the rest uniformly inside the cone, so every pair of views
+    sees the cluster within ``cone_deg`` of each other: the narrow baseline of a camera moving along
+    a row. Framing as in :func:`eval.fruit_scenes.sample_cameras`: a base distance ``d0`` of 0.3-1.5 m
+    beyond the cluster's edge, the focal length chosen so that the cluster's bounding radius covers
+    ``fill`` (drawn) of the half-image at ``d0``, each view at ``d0`` x 0.85-1.15, roll -10..10 deg.
+    """
+    centres = np.stack([e.center for e in ellipsoids])
+    extent = float(np.max(np.linalg.norm(centres, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))
+    d0 = extent + rng.uniform(0.3, max(0.3, 1.5 - extent))
+    f = rng.uniform(*fill) * 0.5 * min(width, height) * d0 / extent
+    k = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(-15, 15))
+    axis = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    e1 = np.cross(axis, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    half = np.radians(cone_deg) / 2
+    phi = rng.uniform(0, 2 * np.pi, n_views)
+    tilt = half * np.sqrt(rng.uniform(0, 1, n_views))  # uniform over the cone's cap (small-angle)
+    if n_views >= 2:
+        phi[1] = phi[0] + np.pi
+        tilt[:2] = half
+    cams = {}
+    for v in range(n_views):
+        d = np.cos(tilt[v]) * axis + np.sin(tilt[v]) * (np.cos(phi[v]) * e1 + np.sin(phi[v]) * e2)
+        eye = d0 * rng.uniform(0.85, 1.15) * d
+        target = rng.normal(scale=0.1 * extent, size=3)
+        c2w = look_at(eye, target, up=(0.0, 0.0, 1.0))
+        roll = np.radians(rng.uniform(-10, 10))
+        rz = np.array([[np.cos(roll), -np.sin(roll), 0.0], [np.sin(roll), np.cos(roll), 0.0], [0.0, 0.0, 1.0]])
+        c2w[:3, :3] = c2w[:3, :3] @ rz
+        cams[f"view_{v:03d}.png"] = Camera(k, width, height, c2w)
+    return cams
+
+
 def make_scene(seed: int, n_objects: int = 10, n_views: int = 3, *, noise_px: float = 0.0, miss_rate: float = 0.0,
                false_rate: float = 0.0, width: int = 320, height: int = 240, shuffle: bool = True,
-               max_aspect: float = 1.5) -> SyntheticScene:
+               max_aspect: float = 1.5, cone_deg: float | None = None, fruit: bool = False) -> SyntheticScene:
     """A random scene with detections: exact ellipses, plus noise (px, 1 sigma on cx, cy, a, b; theta by noise/a),
     a fraction ``miss_rate`` of true detections dropped and ``false_rate`` x (true count) false ones added.
 
+    ``cone_deg``: the views lie in a cone of this full angle (degrees, :func:`cone_cameras`) instead
+    of around the cluster. ``fruit``: a touching cluster of fruit kinds (:func:`fruit_cluster`; the
+    kinds are in ``scene.kinds``) instead of :func:`random_cluster`.
     A detection exists when the object's ellipse centre lies inside the image.
     """
     rng = np.random.default_rng(seed)
-    objs = random_cluster(rng, n_objects, max_aspect=max_aspect)
-    cams = ring_cameras(rng, objs, n_views, width, height)
-    scene = SyntheticScene(cams, objs)
+    kinds = None
+    if fruit:
+        objs, kinds = fruit_cluster(rng, n_objects)
+    else:
+        objs = random_cluster(rng, n_objects, max_aspect=max_aspect)
+    if cone_deg is None:
+        cams = ring_cameras(rng, objs, n_views, width, height)
+    else:
+        cams = cone_cameras(rng, objs, n_views, cone_deg, width, height)
+    scene = SyntheticScene(cams, objs, kinds=kinds)
     for name, cam in cams.items():
         e = project_ellipsoids(objs, cam)
         inside = (e[:, 0] >= 0) & (e[:, 0] <= width - 1) & (e[:, 1] >= 0) & (e[:, 1] <= height - 1)

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from fusion.initialization import (
     initialize_ellipsoid,
+    MAX_LINEAR_ASPECT,
     initialize_ellipsoid_detailed,
     projection_maps,
     triangulate_rays,
@@ -157,8 +158,9 @@ def test_every_fallback_path_gives_an_ellipsoid_in_front_of_the_cameras():
         methods.add(res.method + ("+clamped" if res.clamped else ""))
         assert _in_front_of_all(res.ellipsoid, cams), (seed, res.method)
         assert np.all(res.ellipsoid.radii > 0)
-    assert {"linear", "linear+clamped", "sphere-fallback"} <= methods
-    assert any(m.startswith("linear-shrunk") for m in methods)
+        if res.method != "linear" and len(cams) > 2:  # ill-conditioned fits end plausible (regularised or sphere)
+            assert res.ellipsoid.radii.max() <= MAX_LINEAR_ASPECT * res.ellipsoid.radii.min() and not res.clamped
+    assert {"linear", "linear-regularised", "sphere-fallback"} <= methods
 
 
 def test_triangulate_rays_meets_at_the_common_point():

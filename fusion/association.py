@@ -118,9 +118,11 @@ class AssociationConfig:
     ideal_parallax_deg: float = 40.0
     verify: bool = True
     """Run the full-ellipsoid verification (step 6 of the module docstring)."""
-    seed_min_score: float = 0.5
-    """Detections scoring below this are weak: they join objects, never seed them (the shipped detector's
-    calibrated operating point is 0.5; ``localize --score-thresh`` drops detections below its own threshold)."""
+    seed_min_score: float = 0.4
+    """Detections scoring below this are weak: they join objects, never seed them. Chosen on the validation
+    scenes (data/val3d_128, data/val3d_512; shipped detector, localize's score threshold 0.3): 0.4 keeps
+    71 % of the fruit seen in >= 2 views with 1-2 false objects and association precision 0.905, where 0.5
+    keeps 64 % (1 false) and 0 (no weak detections) 72-73 % with 2-5 false and precision 0.89."""
     seed_max_sigma_rel: float = 0.25
     """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
     verification: VerificationConfig = field(default_factory=VerificationConfig)

@@ -4,7 +4,7 @@ Usage::
 
     .venv/bin/python scripts/bench_localize.py [--sizes 10x3,50x10,200x20,1000x20] [--out results/bench_localize.md]
 
-Each size ``OBJECTSxVIEWS`` is a synthetic scene from ``tests/fusion/scene_factory.py``
+Each size ``OBJECTSxVIEWS`` is a synthetic scene from ``eval/fusion_scenes.py``
 (a touching cluster, 640 x 480 cameras, exact ellipses plus 0.5 px noise, blank
 images). ``localize`` runs in a fresh subprocess per scene; its peak resident
 memory is that child's ``ru_maxrss`` (``os.wait4``), its time the child's wall
@@ -25,10 +25,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
-from tests.fusion.scene_factory import make_scene, write_scene  # noqa: E402
+from quadric_slam.scene_io import atomic_write_json, atomic_write_text
+from eval.fusion_scenes import make_scene, write_scene
 
 
 def run_one(n_objects: int, n_views: int, seed: int, work: Path) -> dict:
@@ -76,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     lines = ["# `localize --detections`: time and memory against scene size", "",
-             f"Machine: shared {os.cpu_count()}-core CPU. Synthetic scenes (tests/fusion/scene_factory.py: touching cluster, "
+             f"Machine: shared {os.cpu_count()}-core CPU. Synthetic scenes (eval/fusion_scenes.py: touching cluster, "
              "640x480 views, exact ellipses + 0.5 px noise, blank images), one fresh `localize` process each, with `--gt` "
              "(report) and the Rerun recording and mesh written. Wall = the whole process (Python start-up and imports "
              "included, about 2-3 s); pipeline = association + initialisation + GTSAM refinement with covariances, "

@@ -56,13 +56,14 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
-from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images  # noqa: E402
-from fusion.pipeline import localize_detections  # noqa: E402
-from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds  # noqa: E402
-from quadric_slam.ellipsoid import project_ellipsoids  # noqa: E402
-from quadric_slam.errors import InputError  # noqa: E402
-from quadric_slam.scene_io import (  # noqa: E402
+from eval.association_metrics import association_precision_recall, label_detections
+from eval.detector_eval import command_line, sha256_prefix
+from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
+from fusion.pipeline import localize_detections
+from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds
+from quadric_slam.ellipsoid import project_ellipsoids
+from quadric_slam.errors import InputError
+from quadric_slam.scene_io import (
     Detection, atomic_write_json, atomic_write_text, load_detections, load_ellipsoids, load_poses, save_detections)
 
 #: Table 3D ("tab:3D") of the paper: rotation (deg), position (cm), relative size (%).
@@ -148,6 +149,11 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     t0 = time.perf_counter()
     result = localize_detections(cameras, dets, min_views=2, use_sigma=use_sigma, refine_poses=False)
     seconds = time.perf_counter() - t0
+    index = {r.id: i for i, r in enumerate(gt_records)}
+    listed = {n: [index[g] for g, views in seen.items() if n in views and g in index] for n in cameras} if seen else None
+    truth = label_detections(cameras, {n: np.array([d.ellipse for d in ds]).reshape(-1, 5) for n, ds in dets.items()},
+                             [r.ellipsoid for r in gt_records], listed)
+    correct, placed, associable = association_precision_recall(result, truth)
     report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                           [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
     localizable = sorted(i for i, views in seen.items() if len(views) >= 2)
@@ -159,6 +165,7 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
             "n_all_views_gt": len(in_all_views), "n_all_views_matched": len(matched & in_all_views),
             "n_matched_seen_in_fewer": len(matched - set(localizable)) if seen else 0,
             "n_false": len(report["false_objects"]), "pipeline_s": seconds,
+            "assoc_correct": correct, "assoc_placed": placed, "assoc_associable": associable,
             "gt_kinds_ratio": [[k, float(radii[r.id][1] / radii[r.id][2])] for r, k in zip(gt_records, kinds) if k],
             "report": report}
 
@@ -177,7 +184,11 @@ def summarise(settings: list[dict]) -> dict:
            "n_matched_seen_in_fewer_views": sum(s["n_matched_seen_in_fewer"] for s in settings),
            "false_objects": sum(s["n_false"] for s in settings),
            "false_objects_per_setting": float(np.mean([s["n_false"] for s in settings])),
-           "pipeline_s": sum(s["pipeline_s"] for s in settings)}
+           "pipeline_s": sum(s["pipeline_s"] for s in settings),
+           "association_precision": (sum(s["assoc_correct"] for s in settings)
+                                     / max(1, sum(s["assoc_placed"] for s in settings))),
+           "association_recall": (sum(s["assoc_correct"] for s in settings)
+                                  / max(1, sum(s["assoc_associable"] for s in settings)))}
     ratios: dict[str, list[float]] = defaultdict(list)
     for s in settings:
         for kind, r in s["gt_kinds_ratio"]:
@@ -204,8 +215,9 @@ def markdown(doc: dict) -> str:
              f"Command: `{doc['command']}`", "",
              "Weights: " + ", ".join(f"`{w}` (sha256 {h})" for w, h in doc["weights_sha256"].items()), "",
              "| Method | rotation (deg) | position (cm) | size (%) | long axis, elongated kinds (deg) | recall | "
-             "found of those seen in all views | false objects (total / per setting) | matched / GT | spheres left out |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "found of those seen in all views | false objects (total / per setting) | association precision / recall | "
+             "matched / GT | spheres left out |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["rows"]:
         s = r["summary"]
         m = s["mean"]
@@ -213,10 +225,11 @@ def markdown(doc: dict) -> str:
                      f"{_f(m['size_error_percent'])} | {_f(s['elongated_mean']['long_axis_error_deg'])} | "
                      f"{_f(None if s['recall'] is None else 100 * s['recall'])} % | "
                      f"{_f(100 * s['found_of_seen_in_all_views'])} % | {s['false_objects']} / "
-                     f"{s['false_objects_per_setting']:.2f} | {s['n_matched']} / {s['n_ground_truth']} | "
+                     f"{s['false_objects_per_setting']:.2f} | {s['association_precision']:.3f} / "
+                     f"{s['association_recall']:.3f} | {s['n_matched']} / {s['n_ground_truth']} | "
                      f"{m['rotation_excluded_spheres']} |")
     for name, (rot, pos, size) in PAPER_3D.items():
-        lines.append(f"| *paper: {name}* | {rot:.1f} | {pos:.1f} | {size:.1f} | | | | | | |")
+        lines.append(f"| *paper: {name}* | {rot:.1f} | {pos:.1f} | {size:.1f} | | | | | | | |")
     lines += ["", f"{doc['n_settings']} settings per row. Errors are pooled over the matched objects of all settings "
               "(Hungarian on centre distance, gated at 2 x the GT mean radius: fusion/report.py, as `localize --gt`). "
               "Rotation: spheres (three GT radii within 5 %) left out. Recall: matched GT objects among those the "

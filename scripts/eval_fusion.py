@@ -16,12 +16,12 @@ Usage::
     detections). Reports association precision / recall and the 3D errors.
 
 Without the fruit data (or with ``--synthetic``), and in addition as a dense-cluster
-check, the same runs use ``tests/fusion/scene_factory.py`` scenes (40 touching
+check, the same runs use ``eval/fusion_scenes.py`` scenes (40 touching
 objects, 640 x 480). The pipeline runs through its Python API
 (:func:`fusion.pipeline.localize_detections`), the same code as ``localize``.
 
 **Narrow baseline** (``(n...)`` sets, ``--narrow-scenes`` scenes each, 12 by default): scenes of
-``tests/fusion/scene_factory.py`` with the views inside a cone of 30-45 degrees (``cone_deg``, drawn
+``eval/fusion_scenes.py`` with the views inside a cone of 30-45 degrees (``cone_deg``, drawn
 per scene; the first two views at the cone's full angle), as a camera moving along an orchard row
 sees a cluster: touching fruit clusters (8-20 fruit of the fruit kinds, 128 x 128) and touching
 40-object clusters (640 x 480), each with exact ellipses in 3 views and noisy ones in 10 views.
@@ -46,15 +46,15 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from fusion.pipeline import localize_detections  # noqa: E402
-from fusion.report import build_report, read_gt_kinds  # noqa: E402
-from quadric_slam.camera import Camera  # noqa: E402
-from quadric_slam.ellipse import normalize_ellipses  # noqa: E402
-from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids  # noqa: E402
-from quadric_slam.scene_io import Detection, atomic_write_json, atomic_write_text, load_ellipsoids, load_poses  # noqa: E402
-from tests.fusion.scene_factory import make_scene  # noqa: E402
+from eval.association_metrics import association_precision_recall
+from fusion.pipeline import localize_detections
+from fusion.report import build_report, read_gt_kinds
+from quadric_slam.camera import Camera
+from quadric_slam.ellipse import normalize_ellipses
+from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
+from quadric_slam.scene_io import Detection, atomic_write_json, atomic_write_text, load_ellipsoids, load_poses
+from eval.fusion_scenes import make_scene
 
 
 def simulate_detections(cameras: dict[str, Camera], gt: list[Ellipsoid], rng: np.random.Generator, noise_px: float = 0.0,
@@ -91,35 +91,6 @@ def simulate_detections(cameras: dict[str, Camera], gt: list[Ellipsoid], rng: np
         dets[name] = [Detection(ellipse=x, score=1.0) for x in e]
         truth[name] = t
     return dets, truth
-
-
-def association_precision_recall(result, truth: dict[str, np.ndarray]) -> tuple[int, int, int]:
-    """``(correct, placed, associable)`` detection counts (see the module docstring)."""
-    tracks = [[truth[n][k] for n, k in o.detections] for o in result.objects]
-    # tracks the pipeline formed but did not report (too few views, failed or implausible fits) were still associated
-    tracks += [[truth[n][k] for n, k in u.detections] for u in result.unlocalized if not u.reason.startswith("no consistent")]
-    best: dict[int, int] = {}
-    labelled = []
-    for labels in tracks:
-        labels = np.array(labels)
-        real = labels[labels >= 0]
-        lab = int(np.bincount(real).argmax()) if len(real) else -1
-        n = int((labels == lab).sum()) if lab >= 0 else 0
-        labelled.append((lab, n, len(labels)))
-        if lab >= 0:
-            best[lab] = max(best.get(lab, 0), n)
-    correct, placed, claimed = 0, 0, set()
-    for lab, n, size in labelled:
-        placed += size
-        if lab >= 0 and n == best[lab] and lab not in claimed:
-            correct += n
-            claimed.add(lab)
-    counts: dict[int, int] = {}
-    for t in truth.values():
-        for k in t[t >= 0]:
-            counts[int(k)] = counts.get(int(k), 0) + 1
-    associable = sum(c for c in counts.values() if c >= 2)
-    return correct, placed, associable
 
 
 def seen_in_all(cameras: dict[str, Camera], truth: dict[str, np.ndarray], n_gt: int) -> list[int]:
@@ -285,14 +256,14 @@ def main(argv: list[str] | None = None) -> int:
     plans.append(("(a') factory 3-view, exact", lambda: factory_scenes(args.scenes, 3), {}))
     plans.append(("(b') factory 10-view, 1 px + 10 % miss + 10 % FP", lambda: factory_scenes(args.scenes, 10), noisy))
     plans.append(("(b') same, --min-views 3", lambda: factory_scenes(args.scenes, 10), {**noisy, "min_views": 3}))
-    sources["factory"] = f"tests/fusion/scene_factory.py, {args.scenes} scenes of 40 touching objects, 640x480"
+    sources["factory"] = f"eval/fusion_scenes.py, {args.scenes} scenes of 40 touching objects, 640x480"
     nn = args.narrow_scenes
     if nn > 0:
         plans.append(("(n1) narrow fruit 3-view, exact", lambda: narrow_scenes(nn, 3, True), {}))
         plans.append(("(n2) narrow fruit 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, True), noisy))
         plans.append(("(n3) narrow touching 3-view, exact", lambda: narrow_scenes(nn, 3, False), {}))
         plans.append(("(n4) narrow touching 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, False), noisy))
-        sources["narrow"] = (f"tests/fusion/scene_factory.py cone_cameras (30-45 deg cone), {nn} scenes per set: touching fruit "
+        sources["narrow"] = (f"eval/fusion_scenes.py cone_cameras (30-45 deg cone), {nn} scenes per set: touching fruit "
                              "clusters (8-20, fruit kinds, 128x128) and 40 touching objects (640x480)")
     if args.only:
         prefixes = [x.strip() for x in args.only.split(",") if x.strip()]

@@ -5,7 +5,7 @@ Usage::
     .venv/bin/python scripts/eval_refine_poses.py [--scenes 5] [--trans-noise 0.01] [--rot-noise-deg 0.5]
                                                   [--out results/fusion/refine_poses]
 
-Each scene (``tests/fusion/scene_factory.py``) is run twice through
+Each scene (``eval/fusion_scenes.py``) is run twice through
 :func:`fusion.pipeline.localize_detections` with the same detections (no ``object_id``) and the
 same perturbed poses: every view's ``camera_to_world`` is moved by a random translation of
 ``--trans-noise`` m and a random rotation of ``--rot-noise-deg`` degrees (fixed lengths, random
@@ -28,13 +28,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from fusion.pipeline import localize_detections  # noqa: E402
-from fusion.report import build_report  # noqa: E402
-from quadric_slam.camera import Camera  # noqa: E402
-from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
-from tests.fusion.scene_factory import make_scene  # noqa: E402
+from fusion.pipeline import localize_detections
+from fusion.report import build_report
+from quadric_slam.camera import Camera
+from quadric_slam.scene_io import atomic_write_json, atomic_write_text
+from eval.fusion_scenes import make_scene
 
 
 def perturb_pose(c2w: np.ndarray, rng: np.random.Generator, trans_m: float, rot_deg: float) -> np.ndarray:

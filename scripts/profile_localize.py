@@ -5,7 +5,7 @@ Usage::
     .venv/bin/python scripts/profile_localize.py [--size 1000x20] [--out results/fusion/profile_1000x20.md]
 
 Runs :func:`fusion.pipeline.localize_detections` once in-process on the benchmark's scene
-(``tests/fusion/scene_factory.py``: a touching cluster, 640 x 480 views, exact ellipses plus 0.5 px
+(``eval/fusion_scenes.py``: a touching cluster, 640 x 480 views, exact ellipses plus 0.5 px
 noise, no ``object_id``) under ``cProfile`` and reports the cumulative time of each phase: the sphere
 association (pair tests, verification of the sphere hypotheses, greedy selection, per-view
 re-assignment), the full-ellipsoid track verification, the closed-form initialisation, the GTSAM
@@ -23,11 +23,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from fusion.pipeline import localize_detections  # noqa: E402
-from quadric_slam.scene_io import atomic_write_text  # noqa: E402
-from tests.fusion.scene_factory import make_scene  # noqa: E402
+from fusion.pipeline import localize_detections
+from quadric_slam.scene_io import atomic_write_text
+from eval.fusion_scenes import make_scene
 
 #: phase -> (file suffix, function name) whose cumulative time is the phase's
 PHASES = {

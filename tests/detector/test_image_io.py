@@ -13,7 +13,7 @@ from quadric_slam.camera import Camera
 from quadric_slam.colmap_io import save_colmap_text
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import load_poses
-from tests.fusion.scene_factory import make_scene, render_image, write_scene
+from eval.fusion_scenes import make_scene, render_image, write_scene
 
 
 def _png(w: int, h: int) -> bytes:

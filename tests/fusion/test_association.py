@@ -15,7 +15,7 @@ from fusion.association import (
     triangulate_rays,
 )
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
-from tests.fusion.scene_factory import make_scene
+from eval.fusion_scenes import make_scene
 
 
 def _run(scene, with_ids=False, config=None):

@@ -15,7 +15,7 @@ from detector.__main__ import main as detector_main
 from eval.metrics_cli import main as metrics_main
 from fusion.localize import main as localize_main
 from tests.eval.metrics_data import synthetic_set
-from tests.fusion.scene_factory import make_scene, write_scene
+from eval.fusion_scenes import make_scene, write_scene
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from fusion.report import build_report, match_to_ground_truth, report_markdown
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.errors3d import ellipsoid_errors
 from quadric_slam.scene_io import Detection, check_ellipsoid_references, load_detections, load_ellipsoids
-from tests.fusion.scene_factory import make_scene, write_scene
+from eval.fusion_scenes import make_scene, write_scene
 
 
 @pytest.fixture(scope="module")

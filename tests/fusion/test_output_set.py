@@ -15,7 +15,7 @@ import pytest
 from fusion.output_set import OUTPUT_NAMES, remove_stale_staging, staged_output
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import check_detections_hash, file_sha256
-from tests.fusion.scene_factory import make_scene, write_scene
+from eval.fusion_scenes import make_scene, write_scene
 
 
 def _staging_left(parent: Path) -> list[str]:

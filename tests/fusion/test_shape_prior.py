@@ -7,7 +7,7 @@ import pytest
 from fusion.pipeline import DEFAULT_SHAPE_PRIOR, localize_detections, parse_shape_prior
 from quadric_slam.errors import InputError
 from quadric_slam.graph import ShapePrior
-from tests.fusion.scene_factory import make_scene
+from eval.fusion_scenes import make_scene
 
 
 def _log_radii_sigma(obj) -> float:

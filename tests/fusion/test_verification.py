@@ -13,7 +13,7 @@ from fusion.verification import (
     tangency_passes,
 )
 from fusion.initialization import CameraStack
-from tests.fusion.scene_factory import make_scene
+from eval.fusion_scenes import make_scene
 
 
 def _lists(scene):

@@ -21,7 +21,7 @@ import fusion.localize
 import fusion.viewer
 from fusion.localize import main, recording_markdown
 from quadric_slam import rerun_log
-from tests.fusion.scene_factory import make_scene, write_scene
+from eval.fusion_scenes import make_scene, write_scene
 
 ROOT = Path(__file__).resolve().parents[2]
 URL_RE = re.compile(r"web viewer at (http://127\.0\.0\.1:(\d+)/\?url=rerun%2Bhttp%3A%2F%2F127\.0\.0\.1%3A(\d+)%2Fproxy)")

@@ -14,7 +14,7 @@ from quadric_slam.camera import Camera
 from quadric_slam.colmap_io import colmap_intrinsics, find_model_dir, load_colmap_poses, save_colmap_text
 from quadric_slam.errors import InputError
 from quadric_slam.scene_io import load_poses, poses_are_scale_free
-from tests.fusion.scene_factory import make_scene, write_scene
+from eval.fusion_scenes import make_scene, write_scene
 
 pycolmap = pytest.importorskip("pycolmap")
 

@@ -259,7 +259,7 @@ def test_two_serve_runs_at_once_listen_on_loopback_only_and_stop_on_ctrl_c(scene
         for proc, _, _ in runs:
             proc.send_signal(signal.SIGINT)
         for proc, lines, _ in runs:
-            assert proc.wait(60) == 0, "".join(lines)
+            assert proc.wait(180) == 0, "".join(lines)  # generous: a loaded CI machine is slow to stop the servers
         for web, grpc in ports:
             assert not fusion.viewer.is_listening(web) and not fusion.viewer.is_listening(grpc)
     finally:

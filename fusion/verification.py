@@ -72,9 +72,11 @@ class VerificationConfig:
     screen_misfit: float = 2.0
     """Only candidates with at most this misfit under the track's current ellipsoid are refitted."""
     merge_center_fraction: float = 0.35
-    tangency_tol_px: float = 2.0
-    """Two-view test: pixels of tangent-line offset forgiven (noise: about 2 sigma of a 1 px detection)."""
-    tangency_rel: float = 0.1
+    tangency_tol_px: float = 4.0
+    """Two-view test: pixels of tangent-line offset forgiven. 4 px (with ``tangency_rel`` 0.2) was chosen on the
+    validation scenes (data/val3d_{128,512}, shipped detector): 2 px / 0.1 rejected a tenth of the true two-view
+    fruit of real detections (recall 71 % against 77 %); 6 px / 0.3 let more false pairs through (precision 0.887)."""
+    tangency_rel: float = 0.2
     """Two-view test: discrepancy forgiven regardless of size (the gate is ``tangency_rel + tangency_tol_px / (2 s)``)."""
     min_views: int = 2
 

@@ -212,11 +212,18 @@ def _listening(pids: list[int]) -> set[tuple[str, int]]:
     return out
 
 
+def _ctrl_c_as_in_a_terminal() -> None:
+    """In the child: SIGINT as a terminal delivers it. pytest-xdist workers ignore SIGINT, and a Python started
+    with SIGINT ignored keeps ignoring it (no KeyboardInterrupt), which is not what a user at a terminal has."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_serving(scene_dir: Path, out: Path) -> tuple[subprocess.Popen, list[str], threading.Event]:
     """``localize --serve`` in a subprocess; its stderr lines are collected in the background."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "fusion.localize", *_args(scene_dir, out, "--serve")], cwd=ROOT,
-                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ctrl_c_as_in_a_terminal)
     lines: list[str] = []
     seen = threading.Event()
 

@@ -15,6 +15,10 @@ def _reject_unknown_fields(cls, d: dict, what: str) -> None:
         raise ValueError(f"unknown {what} config fields: {sorted(unknown)}")
 
 
+#: tuple fields whose JSON value is a list of strings (the others are lists of numbers)
+_STRING_LIST_FIELDS = frozenset({"init_modules"})
+
+
 def _check_field_types(cls, d: dict, what: str) -> None:
     """``ValueError`` naming the first field of ``d`` whose JSON value has not the type of the field's default:
     bool for bool, an integer for int, a number for float, a string for str, a list of numbers (or of lists of
@@ -35,6 +39,8 @@ def _check_field_types(cls, d: dict, what: str) -> None:
             ok = is_num(v)
         elif isinstance(default, str):
             ok = isinstance(v, str)
+        elif f.name in _STRING_LIST_FIELDS:
+            ok = isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v)
         elif isinstance(default, tuple):
             ok = isinstance(v, (list, tuple)) and all(
                 is_num(x) or (isinstance(x, (list, tuple)) and x and all(is_num(y) for y in x)) for x in v)
@@ -43,6 +49,8 @@ def _check_field_types(cls, d: dict, what: str) -> None:
         if not ok:
             kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
                     tuple: "a list of numbers"}[type(default) if type(default) in (bool, int, float, str) else tuple]
+            if f.name in _STRING_LIST_FIELDS:
+                kind = "a list of strings"
             raise ValueError(f"{what} config field {f.name!r} must be {kind}, got {str(v)[:40]!r}")
 
 
@@ -177,11 +185,15 @@ class TrainConfig:
     samples_per_epoch: int = 0  # > 0: the virtual epoch length of the mixture (else the sum of the set sizes)
     photometric: bool = False  # camera-level appearance jitter: white balance, exposure, noise, blur, JPEG
     init_weights: str = ""  # start from these weights (.safetensors of the same architecture), not random
+    # () = every tensor of init_weights (same architecture, strict). Else only these parts, e.g.
+    # ("backbone", "rpn"): the ResNet+FPN and the RPN of a model of any architecture of this
+    # project (pre-training, as the paper starts from MS COCO weights); every other part stays random
+    init_modules: tuple = ()
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["model"] = self.model.to_dict()
-        for k in ("lr_steps", "scale_jitter", "mix_weights"):
+        for k in ("lr_steps", "scale_jitter", "mix_weights", "init_modules"):
             d[k] = list(getattr(self, k))
         return d
 
@@ -191,7 +203,7 @@ class TrainConfig:
         _check_field_types(cls, d, "training")
         kw = dict(d)
         kw["model"] = ModelConfig.from_dict(kw.get("model", {}))
-        for k in ("lr_steps", "scale_jitter", "mix_weights"):
+        for k in ("lr_steps", "scale_jitter", "mix_weights", "init_modules"):
             if k in kw:
                 kw[k] = tuple(kw[k])
         return cls(**kw)

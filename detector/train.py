@@ -49,6 +49,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -248,17 +249,52 @@ def build_train_data(cfg: TrainConfig, train_sets: list[Path]):
     return MixedCropDataset(sets, list(cfg.mix_weights) or None, params, cfg.seed, cfg.samples_per_epoch)
 
 
-def init_from_weights(model: torch.nn.Module, path: str | Path, config) -> None:
-    """Load the tensors of a weights file of the same architecture into ``model`` (fine-tuning).
+#: The parts :func:`init_from_weights` can transfer between architectures: every detector of this
+#: project has a ResNet+FPN ``backbone`` and an ``rpn`` (for the Mask R-CNN baselines they sit in
+#: ``mask_rcnn``).
+TRANSFERABLE_MODULES = ("backbone", "rpn")
 
-    Only the architecture must match; input-scale and inference fields may differ."""
+
+def detector_part(model: torch.nn.Module, name: str) -> torch.nn.Module:
+    """The ``backbone`` or ``rpn`` module of any detector of :func:`detector.baselines.build_detector`."""
+    if name not in TRANSFERABLE_MODULES:
+        raise ValueError(f"init_modules: unknown part {name!r} (one of {', '.join(TRANSFERABLE_MODULES)})")
+    owner = getattr(model, "mask_rcnn", model)
+    return getattr(owner, name)
+
+
+def init_from_weights(model: torch.nn.Module, path: str | Path, config, modules: Sequence[str] = ()) -> None:
+    """Load the tensors of a weights file into ``model`` (fine-tuning or pre-training).
+
+    ``modules`` empty: every tensor, from a model of the same architecture (input-scale and
+    inference fields may differ). Else only those parts (:data:`TRANSFERABLE_MODULES`), from a
+    model of any architecture whose parts have the same shapes; the rest of ``model`` keeps its
+    random initialisation. InputError when the file does not fit."""
     from .weights_io import load_state_into, load_weights
 
     weights = load_weights(path)
-    if weights.config.architecture != config.architecture:
-        raise InputError(str(path), None, "architecture",
-                         f"init_weights is a {weights.config.architecture!r} model, the config trains {config.architecture!r}")
-    load_state_into(model, weights)
+    if not modules:
+        if weights.config.architecture != config.architecture:
+            raise InputError(str(path), None, "architecture",
+                             f"init_weights is a {weights.config.architecture!r} model, the config trains "
+                             f"{config.architecture!r} (set init_modules to transfer only the backbone and RPN)")
+        load_state_into(model, weights)
+        return
+    from .baselines import build_detector
+
+    source = build_detector(weights.config)
+    load_state_into(source, weights)
+    for name in modules:
+        try:
+            src, dst = detector_part(source, name), detector_part(model, name)
+        except ValueError as exc:
+            raise InputError("training config", None, "init_modules", str(exc)) from None
+        try:
+            dst.load_state_dict(src.state_dict(), strict=True)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[:2]
+            raise InputError(str(path), None, name, "does not fit the model the config describes: "
+                             + " ".join(first)) from None
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -396,7 +432,7 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
 
     model = build_detector(cfg.model)
     if cfg.init_weights and ckpt is None:
-        init_from_weights(model, cfg.init_weights, cfg.model)
+        init_from_weights(model, cfg.init_weights, cfg.model, cfg.init_modules)
     model = model.to(dev)
     decay, no_decay = [], []
     for name, p in model.named_parameters():

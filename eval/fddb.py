@@ -465,13 +465,14 @@ def _check_same_config(path: Path, config: dict) -> None:
 def cross_validate(fddb_root: str | Path, folds_dir: str | Path, out_dir: str | Path, train_config,
                    folds: Sequence[int] = tuple(range(1, N_FOLDS + 1)), device: str | None = None,
                    max_iters: int | None = None, progress: bool = True,
-                   trainer: Trainer = _default_trainer) -> dict:
+                   trainer: Trainer = _default_trainer, data_dir: str | Path | None = None) -> dict:
     """Convert all ten folds, then for each fold in ``folds`` train on the other nine and evaluate on it.
 
     ``train_config``: a :class:`detector.config.TrainConfig` (its ``model.image_size`` sets the
     image size of the converted data; ``model.architecture`` picks Ellipse R-CNN or a baseline).
     Returns ``{"folds": {fold: metrics}, "table": cv_table(...)}`` and writes the outputs listed
-    in the module docstring. Raises RuntimeError when a training stops before its end
+    in the module docstring. ``data_dir``: where the converted folds go (default ``OUT/data``; several
+    output folders, one per table row, can share one). Raises RuntimeError when a training stops before its end
     (SIGINT / SIGTERM): rerun to resume.
     """
     out_dir = Path(out_dir)
@@ -480,7 +481,8 @@ def cross_validate(fddb_root: str | Path, folds_dir: str | Path, out_dir: str | 
     if bad:
         raise InputError("command line", "--folds", None, f"folds are 1..{N_FOLDS}, got {bad}")
     _check_same_config(out_dir / "cv_config.json", train_config.to_dict())
-    sets = convert_folds(fddb_root, folds_dir, out_dir / "data", train_config.model.image_size, progress=progress)
+    sets = convert_folds(fddb_root, folds_dir, Path(data_dir) if data_dir is not None else out_dir / "data",
+                         train_config.model.image_size, progress=progress)
     method = getattr(train_config.model, "architecture", "ellipse_rcnn")
     per_fold: dict[int, dict] = {}
     for f in range(1, N_FOLDS + 1):  # earlier finished folds count in the table too

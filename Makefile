@@ -9,7 +9,7 @@ PROFILE ?= cpu
 TABLES := results/tables/$(PROFILE)
 RUNS := runs/tables/$(PROFILE)
 
-.PHONY: install test demo clean tables
+.PHONY: install test demo clean tables fddb
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -45,6 +45,16 @@ tables: $(VENV)/.installed data/fruit/test/annotations.json data/soe/test/annota
 		--scenes data/fruit/scenes3d_3view --scenes10 data/fruit/scenes3d_10view --out $(TABLES)/sof/table_3d
 	$(PY) -m eval regression-study all --profile $(PROFILE)
 	$(PY) -m eval tables all --profile $(PROFILE) --dataset soe
+	$(MAKE) fddb PROFILE=$(PROFILE)
+
+# Table FDDB: three rows x ten folds of cross-validation on the real faces in ../shared/data/real/fddb,
+# in two queues of one thread each (folds 1-5 and 6-10; each resumes where it stopped), then the
+# table and figure in results/tables/PROFILE/fddb/.
+fddb: $(VENV)/.installed
+	OMP_NUM_THREADS=1 $(PY) -m eval fddb-table train --profile $(PROFILE) --folds 1-5 & first=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m eval fddb-table train --profile $(PROFILE) --folds 6-10; second=$$?; \
+	wait $$first && test $$second -eq 0
+	$(PY) -m eval fddb-table render --profile $(PROFILE)
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

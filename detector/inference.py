@@ -22,6 +22,7 @@ so every output is in the caller's pixels (OpenCV convention).
 """
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import cv2
@@ -30,6 +31,7 @@ import torch
 
 from .augment import compose_affine, invert_affine, output_size, resize_affine, shift_affine, transform_ellipses
 from .dataset import image_to_tensor
+from .inference_speed import prepare_for_inference
 from .scale_choice import Probe, choose_working_scale, probe_scales
 from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights
@@ -75,8 +77,11 @@ class EllipseDetector:
     """A loaded Ellipse R-CNN in eval mode."""
 
     def __init__(self, model: torch.nn.Module, config, device: torch.device, metadata: dict | None = None,
-                 weights_path: Path | None = None):
+                 weights_path: Path | None = None, optimize: bool = False):
+        """``optimize``: run a copy of ``model`` rewritten for speed (:mod:`detector.inference_speed`;
+        same outputs to float32 rounding); ``self.model`` stays as given either way."""
         self.model = model.eval()
+        self._runner = prepare_for_inference(copy.deepcopy(self.model)) if optimize else self.model
         self.config = config
         self.device = device
         self.metadata = metadata or {}
@@ -88,7 +93,7 @@ class EllipseDetector:
         path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         dev = resolve_device(device)
         model, config, meta = build_model_from_weights(path, dev)
-        return cls(model, config, dev, meta, path)
+        return cls(model, config, dev, meta, path, optimize=True)
 
     @property
     def native_scale(self) -> bool:
@@ -144,7 +149,7 @@ class EllipseDetector:
                 tensors.append(image_to_tensor(im).to(self.device))
                 backs.append(invert_affine(resize_affine(w, h, dw, dh)))
                 scales.append(dw / w)
-            for pred, back, s in zip(self.model(tensors), backs, scales):
+            for pred, back, s in zip(self._runner(tensors), backs, scales):
                 out.append((_map_back(pred, back, None), s))
         return out
 
@@ -189,7 +194,7 @@ class EllipseDetector:
         results: list[dict | None] = [None] * len(jobs)
         for idx in batches:
             tensors = [image_to_tensor(jobs[j][0]).to(self.device) for j in idx]
-            for j, pred in zip(idx, self.model(tensors)):
+            for j, pred in zip(idx, self._runner(tensors)):
                 _, back, tile, (sw, sh) = jobs[j]
                 d = _map_back(pred, back, None)
                 x0, y0 = tile[0], tile[1]

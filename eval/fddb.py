@@ -465,32 +465,37 @@ def _check_same_config(path: Path, config: dict) -> None:
 def cross_validate(fddb_root: str | Path, folds_dir: str | Path, out_dir: str | Path, train_config,
                    folds: Sequence[int] = tuple(range(1, N_FOLDS + 1)), device: str | None = None,
                    max_iters: int | None = None, progress: bool = True,
-                   trainer: Trainer = _default_trainer, data_dir: str | Path | None = None) -> dict:
+                   trainer: Trainer = _default_trainer, data_dir: str | Path | None = None,
+                   results_dir: str | Path | None = None) -> dict:
     """Convert all ten folds, then for each fold in ``folds`` train on the other nine and evaluate on it.
 
     ``train_config``: a :class:`detector.config.TrainConfig` (its ``model.image_size`` sets the
     image size of the converted data; ``model.architecture`` picks Ellipse R-CNN or a baseline).
     Returns ``{"folds": {fold: metrics}, "table": cv_table(...)}`` and writes the outputs listed
     in the module docstring. ``data_dir``: where the converted folds go (default ``OUT/data``; several
-    output folders, one per table row, can share one). Raises RuntimeError when a training stops before its end
+    output folders, one per table row, can share one). ``results_dir``: where the record goes
+    (``cv_config.json``, ``folds/fold-XX/metrics.json``, ``fddb_cv.json|md``; default ``OUT``): a
+    results folder kept in the repository makes the finished folds survive a fresh machine, while
+    the training runs, the converted data and the large ``predictions.json`` stay in ``OUT``.
+    Raises RuntimeError when a training stops before its end
     (SIGINT / SIGTERM): rerun to resume.
     """
     out_dir = Path(out_dir)
+    record = Path(results_dir) if results_dir is not None else out_dir
     folds = [int(f) for f in folds]
     bad = [f for f in folds if not 1 <= f <= N_FOLDS]
     if bad:
         raise InputError("command line", "--folds", None, f"folds are 1..{N_FOLDS}, got {bad}")
-    _check_same_config(out_dir / "cv_config.json", train_config.to_dict())
+    _check_same_config(record / "cv_config.json", train_config.to_dict())
     sets = convert_folds(fddb_root, folds_dir, Path(data_dir) if data_dir is not None else out_dir / "data",
                          train_config.model.image_size, progress=progress)
     method = getattr(train_config.model, "architecture", "ellipse_rcnn")
     per_fold: dict[int, dict] = {}
     for f in range(1, N_FOLDS + 1):  # earlier finished folds count in the table too
-        done = out_dir / "folds" / f"fold-{f:02d}" / "metrics.json"
+        done = record / "folds" / f"fold-{f:02d}" / "metrics.json"
         if done.is_file():
             per_fold[f] = json.loads(done.read_text(encoding="utf-8"))
     for f in folds:
-        fold_dir = out_dir / "folds" / f"fold-{f:02d}"
         if f in per_fold:
             continue
         run_dir = out_dir / "runs" / f"fold-{f:02d}"
@@ -503,16 +508,16 @@ def cross_validate(fddb_root: str | Path, folds_dir: str | Path, out_dir: str | 
                                    "rerun the same command to resume")
         detector = load_detector(weights, device)
         results, metrics = evaluate_fold(detector, sets.fold_sets[f])
-        atomic_write_json(fold_dir / "predictions.json", results, indent=None)
-        atomic_write_json(fold_dir / "metrics.json", metrics)
+        atomic_write_json(out_dir / "folds" / f"fold-{f:02d}" / "predictions.json", results, indent=None)
+        atomic_write_json(record / "folds" / f"fold-{f:02d}" / "metrics.json", metrics)
         per_fold[f] = metrics
         if progress:
             print(f"fold {f}: " + ", ".join(f"{k} {metrics.get(k)}" for k in TABLE_KEYS), file=sys.stderr)
     table = cv_table(per_fold)
     summary = {"method": method, "folds": {str(f): m for f, m in sorted(per_fold.items())}, "table": table,
                "data": {"n_images": sets.n_images, "n_faces": sets.n_faces, "n_faces_dropped": sets.n_faces_dropped}}
-    atomic_write_json(out_dir / "fddb_cv.json", summary)
-    atomic_write_text(out_dir / "fddb_cv.md", cv_table_markdown(table, method))
+    atomic_write_json(record / "fddb_cv.json", summary)
+    atomic_write_text(record / "fddb_cv.md", cv_table_markdown(table, method))
     return summary
 
 

@@ -1,7 +1,7 @@
 """Table FDDB (``tab:fddb``) and its figure from the cross-validation runs of :mod:`eval.fddb_table`.
 
-Reads ``RUNS/PROFILE/fddb/ROW/folds/fold-XX/metrics.json`` (and ``predictions.json`` for the
-figure), writes ``RESULTS/PROFILE/fddb/table.md``, ``table.json`` and ``figure.png``:
+Reads ``RESULTS/PROFILE/fddb/ROW/folds/fold-XX/metrics.json`` and ``cv_config.json`` (and
+``RUNS/PROFILE/fddb/ROW/folds/fold-XX/predictions.json`` for the figure), writes ``RESULTS/PROFILE/fddb/table.md``, ``table.json`` and ``figure.png``:
 
 * the paper's layout: one row per method and metric (AP^Theta_star, MR^Theta_star), columns
   F-1..F-10 and the average, each of our rows with the paper's row under it;
@@ -24,7 +24,7 @@ import numpy as np
 
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
-from .fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, row_dir
+from .fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, record_dir, row_dir
 from .table_rows import row_by_key
 
 N_FOLDS = 10
@@ -42,11 +42,11 @@ def _fmt(v) -> str:
     return "–" if v is None else f"{v:.1f}"
 
 
-def read_fold_metrics(runs: Path, profile: str, key: str) -> dict[int, dict]:
+def read_fold_metrics(results: Path, profile: str, key: str) -> dict[int, dict]:
     """``{fold: metrics dict}`` of the finished folds of one row."""
     out = {}
     for f in range(1, N_FOLDS + 1):
-        p = row_dir(runs, profile, key) / "folds" / f"fold-{f:02d}" / "metrics.json"
+        p = record_dir(results, profile, key) / "folds" / f"fold-{f:02d}" / "metrics.json"
         if p.is_file():
             out[f] = json.loads(p.read_text(encoding="utf-8"))
     return out
@@ -59,9 +59,9 @@ def row_values(per_fold: dict[int, dict], key: str, common: list[int]) -> dict:
     return {"folds": folds, "avg": float(np.mean(vals)) if common and len(vals) == len(common) else None}
 
 
-def budget_line(runs: Path, profile: str, key: str) -> str | None:
+def budget_line(results: Path, profile: str, key: str) -> str | None:
     """One line of the row's training budget from its ``cv_config.json`` (None before any run)."""
-    p = row_dir(runs, profile, key) / "cv_config.json"
+    p = record_dir(results, profile, key) / "cv_config.json"
     if not p.is_file():
         return None
     c = json.loads(p.read_text(encoding="utf-8"))
@@ -70,9 +70,9 @@ def budget_line(runs: Path, profile: str, key: str) -> str | None:
             f"images {c['model']['image_size']} px (longer side), {init}, rotations up to {c['max_rotation_deg']:g} deg")
 
 
-def build_table(runs: Path, profile: str) -> dict:
+def build_table(results: Path, profile: str) -> dict:
     """The table as a dict: ours and the paper's per row and metric, the gain of R, the budget."""
-    per_row = {k: read_fold_metrics(runs, profile, k) for k in FDDB_ROWS}
+    per_row = {k: read_fold_metrics(results, profile, k) for k in FDDB_ROWS}
     common = [f for f in range(1, N_FOLDS + 1) if all(f in per_row[k] for k in FDDB_ROWS)]
     rows = {}
     for k in FDDB_ROWS:
@@ -81,7 +81,7 @@ def build_table(runs: Path, profile: str) -> dict:
                    "ours": {m: row_values(per_row[k], m, common) for m in (*TABLE_KEYS, *CONTEXT_KEYS)},
                    "paper": {m: {"folds": dict(zip(range(1, N_FOLDS + 1), PAPER_FDDB[k][i][:N_FOLDS])),
                                  "avg": PAPER_FDDB[k][i][N_FOLDS]} for i, m in enumerate(TABLE_KEYS)},
-                   "budget": budget_line(runs, profile, k)}
+                   "budget": budget_line(results, profile, k)}
     gain = {}
     for m in TABLE_KEYS:
         w, wo = rows["ellipse_rcnn_minus_r"]["ours"][m], rows["ellipse_rcnn_minus"]["ours"][m]
@@ -216,7 +216,7 @@ def render_table(runs: Path, results: Path, profile: str, figure_fold: int | Non
     from .coco_io import write_png_atomic
 
     out = Path(results) / profile / "fddb"
-    t = build_table(Path(runs), profile)
+    t = build_table(Path(results), profile)
     atomic_write_json(out / "table.json", t)
     md = out / "table.md"
     atomic_write_text(md, table_markdown(t))

@@ -9,7 +9,9 @@ ellipse IoU 0.75) on the fold.
 
 * ``train``: converts the ten folds once (images resized so the longer side is 256 px, as the
   paper does) into ``RUNS/PROFILE/fddb/data`` and runs every (fold, row) that has no
-  ``metrics.json`` yet, fold by fold (every row of fold 1, then of fold 2, ...), so an interrupted
+  ``RESULTS/PROFILE/fddb/ROW/folds/fold-XX/metrics.json`` yet (the record is kept in the
+  repository, so finished folds survive a fresh machine; training runs and predictions stay in
+  ``RUNS/PROFILE/fddb/ROW``), fold by fold (every row of fold 1, then of fold 2, ...), so an interrupted
   run leaves complete folds for every row; a rerun resumes the interrupted training from its
   checkpoint. ``--folds 1-5`` and ``--folds 6-10`` in two processes share the CPU's two cores.
 * ``render``: ``RESULTS/PROFILE/fddb/table.md|json`` from whatever folds are done, the paper's
@@ -115,9 +117,15 @@ def data_dir(runs: Path, profile: str) -> Path:
     return runs / profile / "fddb" / "data"
 
 
-def train_rows(fddb: Path, runs: Path, profile: str, keys: list[str], folds: list[int],
+def record_dir(results: Path, profile: str, key: str) -> Path:
+    """Where a row's record lives (kept in the repository): ``cv_config.json``, ``folds/fold-XX/metrics.json``."""
+    return results / profile / "fddb" / key
+
+
+def train_rows(fddb: Path, runs: Path, results: Path, profile: str, keys: list[str], folds: list[int],
                device: str | None = None, progress: bool = False) -> None:
-    """Cross-validate every (fold, row) of ``folds`` x ``keys`` that is not done, fold by fold."""
+    """Cross-validate every (fold, row) of ``folds`` x ``keys`` whose ``metrics.json`` is not in
+    ``results`` yet, fold by fold; the training runs and predictions go under ``runs``."""
     from detector.config import TrainConfig
 
     from .fddb import cross_validate
@@ -127,7 +135,8 @@ def train_rows(fddb: Path, runs: Path, profile: str, keys: list[str], folds: lis
         for key in keys:
             print(f"[fddb] fold {fold}, {key}", file=sys.stderr, flush=True)
             cross_validate(fddb / "originalPics", fddb / "FDDB-folds", row_dir(runs, profile, key), configs[key],
-                           [fold], device=device, progress=progress, data_dir=data_dir(runs, profile))
+                           [fold], device=device, progress=progress, data_dir=data_dir(runs, profile),
+                           results_dir=record_dir(results, profile, key))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -157,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError("command line", "--rows", None, f"rows of Table FDDB are {', '.join(FDDB_ROWS)}, got {args.rows!r}")
         folds = parse_folds(args.folds)
         if args.command in ("train", "all"):
-            train_rows(args.fddb, args.runs, args.profile, keys, folds, args.device, args.progress)
+            train_rows(args.fddb, args.runs, args.results, args.profile, keys, folds, args.device, args.progress)
         if args.command in ("render", "all"):
             from .fddb_render import render_table
 

@@ -12,7 +12,7 @@ import pytest
 from detector.config import TrainConfig
 from eval.fddb import convert_folds, read_fold
 from eval.fddb_render import PAPER_R_GAIN, build_table, pick_figure_images, render_table, table_markdown
-from eval.fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, fddb_train_config, main, parse_folds, row_dir
+from eval.fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, fddb_train_config, main, parse_folds, record_dir, row_dir
 from quadric_slam.errors import InputError
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "fddb"
@@ -53,22 +53,23 @@ def test_paper_numbers_average_as_printed():
     assert gain_ap == pytest.approx(PAPER_R_GAIN["AP_theta_star"]) and gain_mr == pytest.approx(PAPER_R_GAIN["MR_theta_star"])
 
 
-def _fake_fold(runs: Path, key: str, fold: int, ap: float, mr: float, preds: list | None = None) -> None:
-    d = row_dir(runs, "cpu", key) / "folds" / f"fold-{fold:02d}"
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "metrics.json").write_text(json.dumps({"AP_theta_star": ap, "MR_theta_star": mr, "AP_star": ap + 1,
-                                                "AP@0.75": ap + 2, "AP50:95": ap + 3}))
-    (d / "predictions.json").write_text(json.dumps(preds or []))
+def _fake_fold(tmp: Path, key: str, fold: int, ap: float, mr: float, preds: list | None = None) -> None:
+    """A finished fold: its metrics in the record (``tmp/results``), its predictions in ``tmp/runs``."""
+    for d in (record_dir(tmp / "results", "cpu", key), row_dir(tmp / "runs", "cpu", key)):
+        (d / "folds" / f"fold-{fold:02d}").mkdir(parents=True, exist_ok=True)
+    (record_dir(tmp / "results", "cpu", key) / "folds" / f"fold-{fold:02d}" / "metrics.json").write_text(
+        json.dumps({"AP_theta_star": ap, "MR_theta_star": mr, "AP_star": ap + 1, "AP@0.75": ap + 2, "AP50:95": ap + 3}))
+    (row_dir(tmp / "runs", "cpu", key) / "folds" / f"fold-{fold:02d}" / "predictions.json").write_text(
+        json.dumps(preds or []))
 
 
 def test_table_averages_over_the_folds_every_row_has(tmp_path):
-    runs = tmp_path / "runs"
     for f in (1, 2):
-        _fake_fold(runs, "mask_rcnn_plus", f, 50 + f, 20)
-        _fake_fold(runs, "ellipse_rcnn_minus", f, 60 + f, 16)
-        _fake_fold(runs, "ellipse_rcnn_minus_r", f, 63 + 2 * f, 12 + f)
-    _fake_fold(runs, "ellipse_rcnn_minus_r", 3, 99, 1)  # only one row has fold 3: not in the averages
-    t = build_table(runs, "cpu")
+        _fake_fold(tmp_path, "mask_rcnn_plus", f, 50 + f, 20)
+        _fake_fold(tmp_path, "ellipse_rcnn_minus", f, 60 + f, 16)
+        _fake_fold(tmp_path, "ellipse_rcnn_minus_r", f, 63 + 2 * f, 12 + f)
+    _fake_fold(tmp_path, "ellipse_rcnn_minus_r", 3, 99, 1)  # only one row has fold 3: not in the averages
+    t = build_table(tmp_path / "results", "cpu")
     assert t["folds_done"] == [1, 2]
     r = t["rows"]["ellipse_rcnn_minus_r"]["ours"]["AP_theta_star"]
     assert r["folds"][3] == 99 and r["avg"] == pytest.approx(66.0)
@@ -89,7 +90,7 @@ def test_render_writes_table_and_figure(tmp_path):
     fold1 = json.loads(sets.fold_sets[1].read_text())
     gt = [{"image_id": a["image_id"], "ellipse": a["ellipse"], "score": 0.9, "category_id": 1} for a in fold1["annotations"]]
     for k in FDDB_ROWS:
-        _fake_fold(runs, k, 1, 60, 15, gt)
+        _fake_fold(tmp_path, k, 1, 60, 15, gt)
     md = render_table(runs, results, "cpu")
     assert md == results / "cpu" / "fddb" / "table.md" and md.is_file()
     assert json.loads((results / "cpu" / "fddb" / "table.json").read_text())["folds_done"] == [1]
@@ -119,3 +120,28 @@ def test_reader_on_the_real_folds():
     assert np.all(e[:, 2] >= e[:, 3])
     vertical = np.abs(np.degrees(e[:, 4])) > 45.0
     assert vertical.mean() > 0.95
+
+
+def test_cross_validation_record_goes_to_the_results_folder(tmp_path):
+    """The record (config, per-fold metrics, table) in ``results_dir``; runs and predictions in OUT;
+    a fold recorded there is not retrained, even when OUT is gone (a fresh machine)."""
+    from detector.config import ModelConfig
+    from eval.fddb import cross_validate
+
+    model = ModelConfig(image_size=64, anchor_sizes=((8,), (16,), (32,), (64,)), rpn_pre_nms_top_n_train=50,
+                        rpn_post_nms_top_n_train=20, rpn_pre_nms_top_n_test=30, rpn_post_nms_top_n_test=10,
+                        rpn_batch_size_per_image=16, box_batch_size_per_image=16, representation_size=32,
+                        detections_per_img=5, architecture="mask_rcnn_plus")
+    cfg = TrainConfig(model=model, batch_size=2, max_iters=1, warmup_iters=0, augment=False, log_every=1,
+                      checkpoint_every=1000, amp=False)
+    out, rec = tmp_path / "runs", tmp_path / "record"
+    cross_validate(FIXTURE, FIXTURE / "FDDB-folds", out, cfg, folds=[2], device="cpu", progress=False, results_dir=rec)
+    assert (rec / "cv_config.json").is_file() and (rec / "folds" / "fold-02" / "metrics.json").is_file()
+    assert (rec / "fddb_cv.md").is_file() and (out / "folds" / "fold-02" / "predictions.json").is_file()
+    assert not (out / "folds" / "fold-02" / "metrics.json").exists() and not (out / "cv_config.json").exists()
+    import shutil
+
+    shutil.rmtree(out)
+    summary = cross_validate(FIXTURE, FIXTURE / "FDDB-folds", out, cfg, folds=[2], device="cpu", progress=False,
+                             results_dir=rec, trainer=lambda *a: pytest.fail("retrained a recorded fold"))
+    assert list(summary["folds"]) == ["2"]

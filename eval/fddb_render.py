@@ -132,7 +132,10 @@ def table_markdown(t: dict) -> str:
     for k, r in t["rows"].items():
         lines.append(f"- **{r['name']}{' with R' if r['R'] else ' without R' if r['R'] is False else ''}**: "
                      f"{r['budget'] or 'not trained'}")
-    lines += ["", "The paper trains each fold for 30,000 iterations from MS COCO weights on a GPU; the `cpu` "
+    lines += ["", "Figure (`figure.png`): one column per photo of the first finished fold (faces cut by the image "
+              "border first), one row per method; ground truth green, predictions at score >= 0.5 orange "
+              "(Mask R-CNN+), magenta (without R) and red (with R).", "",
+              "The paper trains each fold for 30,000 iterations from MS COCO weights on a GPU; the `cpu` "
               "profile is a small fraction of that, so compare the ordering of the rows, not the values."]
     return "\n".join(lines) + "\n"
 
@@ -203,7 +206,8 @@ def fddb_figure(runs: Path, profile: str, fold: int, n: int = 4, score_thresh: f
         for r in json.loads(p.read_text(encoding="utf-8")):
             if r["score"] >= score_thresh:
                 preds.setdefault(r["image_id"], []).append(r["ellipse"])
-        label = row_by_key(k).label if row_by_key(k).marks is None or row_by_key(k).marks[0] else "Ellipse R-CNN- (no R)"
+        marks = row_by_key(k).marks
+        label = row_by_key(k).name + ("" if marks is None else " with R" if marks[0] else " without R")
         for im in chosen:
             rgb = read_image_rgb(ddir / im["file_name"])
             tiles.append(_tile(rgb, gts.get(im["id"], []), preds.get(im["id"], []), PRED_COLORS[k],

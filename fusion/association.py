@@ -20,8 +20,9 @@ Only the camera poses and the ellipses are used (no appearance). The method:
    with ``s = sqrt(a b)`` (the ellipse's mean radius, pixels). Matches under
    ``max_match_cost`` support the hypothesis.
 4. **Global assignment**: hypotheses are accepted greedily by (number of
-   supporting views, mean cost) with lazy re-evaluation, so each detection is
-   used at most once and each object gets at most one detection per view.
+   supporting views, mean cost), re-evaluating after each acceptance the hypotheses
+   that share a detection with it, so each detection is used at most once and
+   each object gets at most one detection per view.
    Accepted tracks are then re-triangulated from all their views and extended
    into the views they missed by a Hungarian assignment per view
    (``scipy.optimize.linear_sum_assignment``) over the still unused detections.
@@ -43,7 +44,6 @@ the ``cameras`` list.
 """
 from __future__ import annotations
 
-import heapq
 import sys
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -55,13 +55,15 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from quadric_slam.camera import Camera
+from quadric_slam.camera import Camera, triangulate_rays
 from quadric_slam.ellipse import dual_conic_to_ellipse
 from quadric_slam.ellipsoid import Ellipsoid
+from quadric_slam.projection import dual_conic_of_spheres, image_parts
 
 from .verification import TrackVerifier, VerificationConfig
 
 
+MIN_TRACK_VIEWS = 2  # a track: detections of one object in at least two views (what two views fix)
 MIN_STRONG_MEMBERS = 2  # an object is founded by at least two detections that are not weak
 WEAK_REASON = (f"no consistent detection of the same object in another view with at least {MIN_STRONG_MEMBERS} strong ones "
                "(a low-score or high-sigma detection may join an object but never founds one)")
@@ -86,7 +88,11 @@ def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray
 
 @dataclass
 class AssociationConfig:
-    """Gates and weights of the association (dimensionless unless stated)."""
+    """Gates and weights of the association (dimensionless unless stated).
+
+    A track needs detections in at least ``MIN_TRACK_VIEWS`` (2) views; how many views a *reported* object
+    needs is the pipeline's one ``min_views`` setting (``localize --min-views``), applied after the association.
+    """
 
     max_ray_gap: float = 0.5
     """Pair gate: closest distance of the two centre rays over the mean implied radius."""
@@ -95,27 +101,29 @@ class AssociationConfig:
     max_match_cost: float = 0.45
     """Verification gate on ``|dc| / s_pred + size_weight * |log(s_obs / s_pred)|``."""
     size_weight: float = 1.0
+    """Weight of the size term ``|log(s_obs / s_pred)|`` against the centre term in the match cost."""
     pixel_tolerance: float = 1.0
     """Pixels of centre distance and of mean-radius difference forgiven in the cost (detection noise)."""
     refinement_passes: int = 2
+    """Accepted tracks are re-triangulated from all their views and re-verified this many times."""
     duplicate_cell: float = 0.2
     """Seed spheres closer than this fraction of the median radius (same radius bin) are verified once."""
     min_support_fraction: float = 0.4
     """A track must be detected in at least this fraction of the views its sphere projects into
     (centre inside the image); removes ghost tracks made of false positives in a few of many views."""
-    """Accepted tracks are re-triangulated from all their views and re-verified this many times."""
     candidates_per_view: int = 4
+    """How many nearest detections (by centre) per view each hypothesis keeps as candidates."""
     partners_per_detection: int = 3
     """In a pair test each detection keeps its best few partners in the other view (rows and columns)."""
-    """How many nearest detections (by centre) per view each hypothesis keeps as candidates."""
-    min_views: int = 2
-    """A track needs detections in at least this many views to be reported as associated."""
     all_pairs_up_to: int = 8
     """With at most this many views every view pair seeds hypotheses; above, ``partners_per_view``."""
     partners_per_view: int = 4
+    """With more than ``all_pairs_up_to`` views, each view seeds with this many partner views (parallax closest
+    to ``ideal_parallax_deg``)."""
     min_parallax_deg: float = 2.0
     """View pairs whose triangulation angle at the scene is below this seed no hypotheses."""
     ideal_parallax_deg: float = 40.0
+    """The triangulation angle (degrees) at the scene of the partner views a view prefers for seeding."""
     verify: bool = True
     """Run the full-ellipsoid verification (step 6 of the module docstring)."""
     seed_min_score: float = 0.4
@@ -126,6 +134,7 @@ class AssociationConfig:
     seed_max_sigma_rel: float = 0.25
     """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
     verification: VerificationConfig = field(default_factory=VerificationConfig)
+    """Gates of the full-ellipsoid verification (:class:`fusion.verification.VerificationConfig`)."""
 
 
 @dataclass
@@ -176,42 +185,34 @@ def _focal(camera: Camera) -> float:
     return float(np.sqrt(camera.K[0, 0] * camera.K[1, 1]))
 
 
+def sphere_images(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Image centres and mean radii ``(cx, cy, sqrt(a b))`` (H, 3), pixels, of spheres (centres (H, 3), radii (H,),
+    metres) by ``P`` (3, 4); the projection and validity rule of :mod:`quadric_slam.projection`
+    (``sqrt(a b) = det(M)^(1/4)``). Invalid rows (second item False) hold NaN."""
+    img = image_parts(*dual_conic_of_spheres(p, centers, radii))
+    m = img.shape
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    out = np.concatenate([img.centre, np.sqrt(np.sqrt(det))[:, None]], axis=1)
+    out[~img.valid] = np.nan
+    return out, img.valid
+
+
 def project_spheres(camera: Camera, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact image ellipses ``(H, 5)`` of spheres and a validity mask ``(H,)``.
+    """Exact image ellipses ``(H, 5)`` of spheres and a validity mask ``(H,)`` (invalid rows hold NaN).
 
-    A sphere is valid when it lies wholly in front of the camera (depth of the
-    centre minus the radius above 1 mm); invalid rows hold NaN.
+    ``C* = P Q* P^T`` and the validity rule (the sphere lies wholly in front of the camera) of
+    :mod:`quadric_slam.projection`.
     """
-    centers = np.asarray(centers, float).reshape(-1, 3)
-    radii = np.asarray(radii, float).reshape(-1)
-    depth = camera.to_camera(centers)[:, 2]
-    valid = (depth - radii > 1e-3) & np.isfinite(depth) & (radii > 0)
-    out = np.full((len(centers), 5), np.nan)
-    if np.any(valid):
-        c, r = centers[valid], radii[valid]
-        q = np.zeros((len(c), 4, 4))  # Q* of a sphere: [[r^2 I - c c^T, -c], [-c^T, -1]]
-        q[:, :3, :3] = r[:, None, None] ** 2 * np.eye(3) - c[:, :, None] * c[:, None, :]
-        q[:, :3, 3] = -c
-        q[:, 3, :3] = -c
-        q[:, 3, 3] = -1.0
-        p = camera.P
-        out[valid] = dual_conic_to_ellipse(p @ q @ p.T)
-    return out, valid
+    img = image_parts(*dual_conic_of_spheres(camera.P, centers, radii))
+    out = np.full((len(img.valid), 5), np.nan)
+    if np.any(img.valid):
+        out[img.valid] = dual_conic_to_ellipse(img.dual_conic[img.valid])
+    return out, img.valid
 
 
-def triangulate_rays(origins: np.ndarray, directions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares closest point to rays, batched: origins/directions ``(H, M, 3)``, weights ``(H, M)``.
-
-    Minimises ``sum_m w_m |(I - d_m d_m^T)(x - o_m)|^2``; rays with weight 0 are ignored.
-    """
-    o = np.asarray(origins, float)
-    d = np.asarray(directions, float)
-    w = np.ones(o.shape[:-1]) if weights is None else np.asarray(weights, float)
-    proj = np.eye(3) - d[..., :, None] * d[..., None, :]  # (H, M, 3, 3)
-    a = np.einsum("hm,hmij->hij", w, proj)
-    b = np.einsum("hm,hmij,hmj->hi", w, proj, o)
-    a = a + 1e-12 * np.eye(3)
-    return np.linalg.solve(a, b[..., None])[..., 0]
+def _triangulate(origins: np.ndarray, directions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """:func:`quadric_slam.camera.triangulate_rays` with a 1e-12 ridge (pairs of nearly parallel rays stay solvable)."""
+    return triangulate_rays(origins, directions, weights, ridge=1e-12)
 
 
 # ----------------------------------------------------------------------------- the associator
@@ -228,6 +229,7 @@ class _Views:
         self.sizes = [ellipse_mean_radius(e) for e in self.ellipses]
         self.rays = [centre_rays(c, e[:, :2]) for c, e in zip(cameras, self.ellipses)]
         self.origins = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
+        self.P = [c.P for c in cameras]
         self.focals = np.array([_focal(c) for c in cameras])
         self.trees = [cKDTree(e[:, :2]) if len(e) else None for e in self.ellipses]
 
@@ -249,7 +251,7 @@ def choose_view_pairs(cameras: list[Camera], config: AssociationConfig) -> list[
         return all_pairs
     origins = np.stack([c.center for c in cameras])
     axes = np.stack([c.camera_to_world[:3, 2] for c in cameras])
-    scene = triangulate_rays(origins[None], axes[None])[0]
+    scene = _triangulate(origins[None], axes[None])[0]
     to_cam = origins - scene
     to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
     parallax = np.degrees(np.arccos(np.clip(to_cam @ to_cam.T, -1.0, 1.0)))
@@ -366,18 +368,19 @@ def _correct_pair(views: _Views, i: int, j: int, det_i: np.ndarray, det_j: np.nd
     """Refine pair spheres: shift the observed centres by the sphere's perspective offset, re-triangulate, rescale."""
     obs = [views.ellipses[i][det_i], views.ellipses[j][det_j]]
     cams = [views.cameras[i], views.cameras[j]]
+    projections = [views.P[i], views.P[j]]
     origins = np.stack([views.origins[i], views.origins[j]])
     for _ in range(iterations):
         dirs, scale_logs, valid_all = [], [], np.ones(len(centres), bool)
-        for cam, e in zip(cams, obs):
-            pred, valid = project_spheres(cam, centres, radii)
+        for cam, p, e in zip(cams, projections, obs):
+            pred, valid = sphere_images(p, centres, radii)
             valid_all &= valid
             offset = np.where(valid[:, None], pred[:, :2] - cam.project(centres), 0.0)
             dirs.append(centre_rays(cam, e[:, :2] - offset))
             with np.errstate(divide="ignore", invalid="ignore"):
-                scale_logs.append(np.where(valid, np.log(ellipse_mean_radius(e) / ellipse_mean_radius(np.where(valid[:, None], pred, 1.0))), 0.0))
+                scale_logs.append(np.where(valid, np.log(ellipse_mean_radius(e) / np.where(valid, pred[:, 2], 1.0)), 0.0))
         d = np.stack(dirs, axis=1)  # (H, 2, 3)
-        new_c = triangulate_rays(np.broadcast_to(origins, d.shape), d)
+        new_c = _triangulate(np.broadcast_to(origins, d.shape), d)
         new_r = radii * np.exp(0.5 * (scale_logs[0] + scale_logs[1]))
         centres = np.where(valid_all[:, None], new_c, centres)
         radii = np.where(valid_all, new_r, radii)
@@ -404,13 +407,13 @@ class _Hypotheses:
 def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
     """Project every hypothesis into every view and keep the K nearest active detections with their costs."""
     h, v, k = len(centres), len(views), config.candidates_per_view
-    det = np.full((h, v, k), -1, dtype=np.int64)
-    cost = np.full((h, v, k), np.inf)
+    det = np.full((v, h, k), -1, dtype=np.int64)  # filled view by view (contiguous), returned as (H, V, K)
+    cost = np.full((v, h, k), np.inf)
     for view in range(v):
         tree = views.trees[view]
         if tree is None or h == 0:
             continue
-        pred, valid = project_spheres(views.cameras[view], centres, radii)
+        pred, valid = sphere_images(views.P[view], centres, radii)
         cam = views.cameras[view]
         inside = valid & (pred[:, 0] > -0.5 * cam.width) & (pred[:, 0] < 1.5 * cam.width)
         inside &= (pred[:, 1] > -0.5 * cam.height) & (pred[:, 1] < 1.5 * cam.height)
@@ -419,7 +422,7 @@ def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[
             continue
         n = tree.n
         kk = min(k + 4, n)  # a few extra: inactive detections are filtered out below
-        s_pred = ellipse_mean_radius(pred[rows])
+        s_pred = pred[rows, 2]
         bound = float(np.max(s_pred) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
         dist, idx = tree.query(pred[rows, :2], k=kk, distance_upper_bound=bound)
         dist, idx = dist.reshape(len(rows), kk), idx.reshape(len(rows), kk)
@@ -433,9 +436,9 @@ def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[
         c_sorted = np.take_along_axis(c, order, axis=1)
         i_sorted = np.where(np.isfinite(c_sorted), np.take_along_axis(idx_safe, order, axis=1), -1)
         kw = c_sorted.shape[1]
-        det[rows, view, :kw] = i_sorted
-        cost[rows, view, :kw] = c_sorted
-    return _Hypotheses(det, cost)
+        det[view, rows, :kw] = i_sorted
+        cost[view, rows, :kw] = c_sorted
+    return _Hypotheses(np.ascontiguousarray(det.transpose(1, 0, 2)), np.ascontiguousarray(cost.transpose(1, 0, 2)))
 
 
 def _flat_used(used: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -445,59 +448,106 @@ def _flat_used(used: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _available(gdet: np.ndarray, cost: np.ndarray, used_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per hypothesis and view, the first still unused candidate: ``(slot (..., V), cost (..., V))``; slot -1 none."""
-    ok = (gdet >= 0) & ~used_flat[np.maximum(gdet, 0)] & np.isfinite(cost)
-    first = np.argmax(ok, axis=-1)
-    has = np.take_along_axis(ok, first[..., None], axis=-1)[..., 0]
-    c = np.where(has, np.take_along_axis(cost, first[..., None], axis=-1)[..., 0], np.inf)
-    return np.where(has, first, -1), c
+    """Per hypothesis and view, the first still unused candidate: ``(slot (..., V), cost (..., V))``; slot -1 none.
+
+    ``gdet`` (..., V, K) indexes ``used_flat`` (-1: no candidate, which reads ``used_flat``'s last entry, always
+    False; its cost is inf). Vectorised over the K candidate columns (K is small: a reduction over such a
+    short axis costs more per row than a few whole-array passes).
+    """
+    ok = ~used_flat[gdet] & np.isfinite(cost)
+    k = cost.shape[-1]
+    slot = np.full(cost.shape[:-1], -1, np.int64)
+    best = np.full(cost.shape[:-1], np.inf)
+    for j in range(k - 1, -1, -1):  # the first usable column wins
+        slot = np.where(ok[..., j], j, slot)
+        best = np.where(ok[..., j], cost[..., j], best)
+    return slot, best
 
 
-def _priority(ccost: np.ndarray) -> tuple[int, float]:
+def _priorities(ccost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Support (number of views with a candidate) and mean cost of hypotheses' current candidates ``(..., V)``."""
     finite = np.isfinite(ccost)
-    n = int(finite.sum())
-    return -n, float(ccost[finite].sum() / n) if n else np.inf
+    n = finite.sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return n, np.where(finite, ccost, 0.0).sum(axis=-1) / n
+
+
+class _HypothesesOfDetection:
+    """Inverted index: which hypotheses (positions into ``gdet``'s first axis) list a flat detection id as a candidate."""
+
+    def __init__(self, gdet: np.ndarray):
+        ids = gdet.reshape(-1)
+        rows = np.repeat(np.arange(len(gdet)), ids.size // max(len(gdet), 1))
+        ok = ids >= 0
+        order = np.argsort(ids[ok], kind="stable")
+        self.ids = ids[ok][order]
+        self.rows = rows[ok][order]
+
+    def of(self, detection_ids: list[int]) -> np.ndarray:
+        """The hypotheses listing any of ``detection_ids`` (sorted, unique)."""
+        lo = np.searchsorted(self.ids, detection_ids, side="left")
+        hi = np.searchsorted(self.ids, detection_ids, side="right")
+        return np.unique(np.concatenate([self.rows[a:b] for a, b in zip(lo.tolist(), hi.tolist())]))
+
+
+def _distinct_candidates(hyp: _Hypotheses, gdet: np.ndarray, used_flat: np.ndarray, min_views: int) -> np.ndarray:
+    """The hypotheses worth selecting from, in increasing index: support >= ``min_views``, and of those with the
+    same initial assignment (the same object seen from several seed pairs) only the cheapest."""
+    slot, ccost = _available(gdet, hyp.cost, used_flat)
+    support, mean_cost = _priorities(ccost)
+    keep = np.flatnonzero(support >= min_views)
+    if len(keep) == 0:
+        return keep
+    best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
+    order = np.lexsort((mean_cost[keep], -support[keep]))
+    _, first = np.unique(best[order], axis=0, return_index=True)
+    return np.sort(keep[order][first])
 
 
 def _greedy_accept(hyp: _Hypotheses, used: list[np.ndarray], min_views: int) -> list[dict[int, int]]:
-    """Lazy greedy selection by (support, mean cost); marks the detections it takes in ``used``.
+    """Greedy selection by (support, mean cost); marks the detections it takes in ``used``.
 
-    A hypothesis' priority can only worsen as detections get used, so a popped
-    hypothesis whose re-evaluated priority still beats the heap's best is accepted.
+    The best hypothesis (most views with an unused candidate, then the lowest mean cost of its cheapest unused
+    candidates, then the lowest index) is accepted and its detections are marked used; every hypothesis that
+    lists one of them among its candidates is then re-evaluated at once (an inverted index from detections to
+    hypotheses), so the priorities are always current. Priorities only worsen as detections get used, so
+    the candidates of the current best support are kept as a set and only re-found when it empties.
     """
     h, v = hyp.det.shape[:2]
     if h == 0:
         return []
     used_flat, offsets = _flat_used(used)
     gdet = np.where(hyp.det >= 0, hyp.det + offsets[:v][None, :, None], -1)
-    slot, ccost = _available(gdet, hyp.cost, used_flat)
-    support = np.isfinite(ccost).sum(axis=1)
-    keep = np.flatnonzero(support >= min_views)
-    if len(keep) == 0:
+    live = _distinct_candidates(hyp, gdet, used_flat, min_views)
+    if len(live) == 0:
         return []
-    best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
-    mean_cost = np.where(np.isfinite(ccost[keep]), ccost[keep], 0.0).sum(axis=1) / support[keep]
-    # identical initial assignments are the same object seen from several seed pairs: keep the cheapest
-    order = np.lexsort((mean_cost, -support[keep]))
-    keep, best, mean_cost = keep[order], best[order], mean_cost[order]
-    _, first = np.unique(best, axis=0, return_index=True)
-    first = np.sort(first)
-    heap = [(-int(support[keep[f]]), float(mean_cost[f]), int(keep[f])) for f in first]
-    heapq.heapify(heap)
+    det, g, cost = hyp.det[live], gdet[live], hyp.cost[live]
+    slot, ccost = _available(g, cost, used_flat)
+    support, mean_cost = _priorities(ccost)
+    index = _HypothesesOfDetection(g)
+    accepted = np.zeros(len(live), bool)
     tracks = []
-    while heap:
-        neg_n, mc, hh = heapq.heappop(heap)
-        s_h, c_h = _available(gdet[hh], hyp.cost[hh], used_flat)
-        pr = _priority(c_h)
-        if -pr[0] < min_views:
-            continue
-        if pr != (neg_n, mc) and heap and pr > heap[0][:2]:
-            heapq.heappush(heap, (*pr, hh))
-            continue
-        track = {int(view): int(hyp.det[hh, view, s_h[view]]) for view in range(v) if s_h[view] >= 0}
-        for view, d in track.items():
-            used_flat[offsets[view] + d] = True
+    top, tied = 0, np.zeros(0, np.int64)
+    while True:
+        # the hypotheses with the most support (``tied``, in increasing index); supports only fall, so no
+        # other hypothesis joins them and the set is only re-found when it empties
+        tied = tied[support[tied] == top]
+        if len(tied) == 0:
+            top = int(support.max())
+            if top < min_views:
+                break
+            tied = np.flatnonzero(support == top)
+        k = int(tied[np.argmin(mean_cost[tied])])
+        track = {view: int(det[k, view, s]) for view, s in enumerate(slot[k].tolist()) if s >= 0}
+        taken = [int(offsets[view]) + d for view, d in track.items()]
+        used_flat[taken] = True
         tracks.append(track)
+        accepted[k] = True
+        support[k] = -1  # each hypothesis gives at most one track
+        hit = index.of(taken)
+        hit = hit[~accepted[hit]]
+        slot[hit], c_hit = _available(g[hit], cost[hit], used_flat)
+        support[hit], mean_cost[hit] = _priorities(c_hit)
     for view in range(len(used)):
         used[view][:] = used_flat[offsets[view]:offsets[view + 1]]
     return tracks
@@ -522,17 +572,17 @@ def _track_spheres(views: _Views, tracks: list[dict[int, int]], iterations: int 
     centres = None
     for _ in range(iterations + 1):
         dirs = np.stack([centre_rays(views.cameras[view], centres_px[:, view] - offsets[:, view]) for view in range(v)], axis=1)
-        centres = triangulate_rays(origins, dirs, w)
+        centres = _triangulate(origins, dirs, w)
         dist = np.linalg.norm(centres[:, None, :] - views.origins[None], axis=-1)
         if radii is None:
             r_each = radius_from_apparent_size(sizes, dist, views.focals[None, :])
             radii = np.exp((w * np.log(np.maximum(r_each, 1e-12))).sum(1) / w.sum(1))
         logs = np.zeros((t, v))
         for view in range(v):
-            pred, valid = project_spheres(views.cameras[view], centres, radii)
+            pred, valid = sphere_images(views.P[view], centres, radii)
             ok = valid & (w[:, view] > 0)
             offsets[ok, view] = pred[ok, :2] - views.cameras[view].project(centres[ok])
-            logs[ok, view] = np.log(sizes[ok, view] / ellipse_mean_radius(pred[ok]))
+            logs[ok, view] = np.log(sizes[ok, view] / pred[ok, 2])
         radii = radii * np.exp((w * logs).sum(1) / w.sum(1))
     return centres, radii
 
@@ -544,7 +594,7 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
     view the tracks are assigned to the detections marked in ``free`` by the
     match cost (gated at ``max_match_cost``), so a detection goes to the track it
     fits best rather than to the one accepted first. Tracks left with fewer than
-    ``min_views`` views are dropped.
+    ``MIN_TRACK_VIEWS`` views are dropped.
     """
     if not tracks:
         return []
@@ -553,7 +603,7 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
     n_visible = np.zeros(len(tracks), np.int64)
     for view in range(len(views)):
         cam = views.cameras[view]
-        pred, valid = project_spheres(cam, centres, radii)
+        pred, valid = sphere_images(views.P[view], centres, radii)
         with np.errstate(invalid="ignore"):
             n_visible += valid & (pred[:, 0] >= 0) & (pred[:, 0] <= cam.width - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= cam.height - 1)
         cand = np.flatnonzero(free[view])
@@ -563,7 +613,7 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
         if len(rows) == 0:
             continue
         # sparse candidate edges (track, free detection) from a k-d tree over the free detections
-        s_pred = ellipse_mean_radius(pred[rows])
+        s_pred = pred[rows, 2]
         tree = cKDTree(views.ellipses[view][cand, :2])
         k = min(config.candidates_per_view + 4, len(cand))
         bound = float(np.max(s_pred) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
@@ -582,19 +632,31 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
         graph = coo_matrix((np.ones(len(e_row)), (e_row, n_r + e_col)), shape=(n_r + n_c, n_r + n_c))
         _, comp = connected_components(graph, directed=False)
         edge_comp = comp[e_row]
-        order = np.argsort(edge_comp, kind="stable")
+        alone = np.bincount(edge_comp)[edge_comp] == 1  # a component of one edge: its assignment is that edge
+        for r, c in zip(rows[e_row[alone]].tolist(), cand[e_col[alone]].tolist()):
+            new_tracks[r][view] = c
+        shared = np.flatnonzero(~alone)
+        order = shared[np.argsort(edge_comp[shared], kind="stable")]
         bounds = np.flatnonzero(np.diff(edge_comp[order])) + 1
-        for group in np.split(order, bounds):
-            r_u, r_inv = np.unique(e_row[group], return_inverse=True)
-            c_u, c_inv = np.unique(e_col[group], return_inverse=True)
-            sub = np.full((len(r_u), len(c_u)), 1e6)
-            sub[r_inv, c_inv] = e_cost[group]
-            rr, cc = linear_sum_assignment(sub)
-            for r, c in zip(rr, cc):
-                if sub[r, c] < config.max_match_cost:
-                    new_tracks[rows[r_u[r]]][view] = int(cand[c_u[c]])
+        for group in np.split(order, bounds) if len(order) else []:
+            for r, c in _assign_component(e_row[group].tolist(), e_col[group].tolist(), e_cost[group], config.max_match_cost):
+                new_tracks[int(rows[r])][view] = int(cand[c])
     return [t for t, nv in zip(new_tracks, n_visible)
-            if len(t) >= config.min_views and len(t) >= config.min_support_fraction * nv]
+            if len(t) >= MIN_TRACK_VIEWS and len(t) >= config.min_support_fraction * nv]
+
+
+def _assign_component(e_row: list[int], e_col: list[int], e_cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
+    """Hungarian assignment (``linear_sum_assignment``) of one connected component of gated edges.
+
+    ``e_row``/``e_col`` (track, detection) and ``e_cost`` list the edges; missing pairs cost 1e6. Returns the
+    assigned ``(row, column)`` pairs with cost under ``gate``, in the rows' increasing order.
+    """
+    r_u, c_u = sorted(set(e_row)), sorted(set(e_col))
+    r_at, c_at = {r: i for i, r in enumerate(r_u)}, {c: i for i, c in enumerate(c_u)}
+    sub = np.full((len(r_u), len(c_u)), 1e6)
+    sub[[r_at[r] for r in e_row], [c_at[c] for c in e_col]] = e_cost
+    rr, cc = linear_sum_assignment(sub)
+    return [(r_u[r], c_u[c]) for r, c in zip(rr.tolist(), cc.tolist()) if sub[r, c] < gate]
 
 
 def _merge_duplicate_spheres(centres: np.ndarray, radii: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
@@ -626,15 +688,15 @@ def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.
     centres, radii = _merge_duplicate_spheres(np.concatenate(cs), np.concatenate(rs), config.duplicate_cell)
     hyp = _verify(views, centres, radii, active, config)
     trial = [u.copy() for u in used]
-    tracks = _greedy_accept(hyp, trial, config.min_views)
+    tracks = _greedy_accept(hyp, trial, MIN_TRACK_VIEWS)
     for _ in range(config.refinement_passes):
         # re-triangulate the accepted tracks from all their views (far more accurate than a pair) and
         # select again from scratch: refined spheres first, so fragments of one object merge
         t_c, t_r = _track_spheres(views, tracks)
         ref = _verify(views, t_c, t_r, active, config)
         trial = [u.copy() for u in used]
-        tracks = _greedy_accept(ref, trial, config.min_views)
-        tracks += _greedy_accept(hyp, trial, config.min_views)
+        tracks = _greedy_accept(ref, trial, MIN_TRACK_VIEWS)
+        tracks += _greedy_accept(hyp, trial, MIN_TRACK_VIEWS)
     for view, u in enumerate(trial):
         used[view] |= u
     return tracks
@@ -688,8 +750,7 @@ def associate(
             geo = reassign_per_view(views, geo, free, config)
     geo_ellipsoids: list[Ellipsoid | None] = [None] * len(geo)
     if geo and config.verify:
-        vconf = VerificationConfig(**{**config.verification.__dict__, "min_views": config.min_views})
-        geo, geo_ellipsoids = TrackVerifier(cameras, views.ellipses, vconf).verify(geo, free)
+        geo, geo_ellipsoids = TrackVerifier(cameras, views.ellipses, config.verification).verify(geo, free)
     strong = [sum(not views.weak[v][d] for v, d in tr.items()) >= MIN_STRONG_MEMBERS for tr in geo]
     weak_only = [tr for tr, ok in zip(geo, strong) if not ok]
     geo = [tr for tr, ok in zip(geo, strong) if ok]
@@ -697,12 +758,12 @@ def associate(
 
     tracks = tracks_known + geo
     ids: list[int | None] = [*known_ids, *([None] * len(geo))]
-    small = [ti for ti, tr in enumerate(tracks) if len(tr) < config.min_views]
+    small = [ti for ti, tr in enumerate(tracks) if len(tr) < MIN_TRACK_VIEWS]
     result = Association()
     reasons: dict[tuple[int, int], str] = {}
     for ti in small:  # known-id objects seen in too few views
         for view, d in tracks[ti].items():
-            reasons[(view, d)] = f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), fewer than {config.min_views}"
+            reasons[(view, d)] = f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), fewer than {MIN_TRACK_VIEWS}"
     for tr in weak_only:
         for view, d in tr.items():
             reasons[(view, d)] = WEAK_REASON

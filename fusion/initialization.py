@@ -43,10 +43,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadric_slam.camera import Camera
+from quadric_slam.camera import Camera, triangulate_rays
 from quadric_slam.ellipse import ellipse_to_dual_conic, normalize_ellipses
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.errors import GeometryError
+from quadric_slam.projection import project_dual_quadrics
 
 MIN_RADIUS_FRACTION = 1e-2  # eigenvalue clamp: no radius below 1 % of the largest
 TWO_VIEW_RIDGE = 0.01  # weight of the sphere prior in the two-view solve (normalised units)
@@ -149,14 +150,6 @@ def _viewing_rays(cams: CameraStack, ellipses: np.ndarray) -> tuple[np.ndarray, 
     return cams.centers, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def triangulate_rays(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Least-squares intersection (3,) of rays ``origins + t directions`` (directions unit)."""
-    proj = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]  # I - d d^T
-    a = proj.sum(axis=0)
-    b = np.einsum("nij,nj->i", proj, origins)
-    return np.linalg.solve(a, b)
-
-
 def _check_ray_geometry(directions: np.ndarray, min_ray_angle_deg: float) -> None:
     cross = np.cross(directions[:, None, :], directions[None, :, :])
     max_sin = float(np.sqrt((cross**2).sum(-1)).max())
@@ -235,10 +228,9 @@ def _shrink_to_front(center: np.ndarray, shape: np.ndarray, cams: CameraStack) -
 
 
 def _all_in_front(e: Ellipsoid, cams: CameraStack) -> bool:
-    """The whole ellipsoid is in front of every camera plane and no camera centre lies inside it."""
-    n = cams.world_to_camera[:, 2, :3]
-    min_depth = cams.depths(e.center) - np.sqrt(np.einsum("ni,ij,nj->n", n, e.shape_matrix, n))
-    return bool(np.all(min_depth > 0) and not np.any(e.contains(cams.centers)))
+    """The ellipsoid projects into every camera: wholly in front of each camera plane (so no camera centre lies
+    inside it), the validity rule of :mod:`quadric_slam.projection`."""
+    return bool(np.all(project_dual_quadrics(cams.P, e.dual_quadric()).valid))
 
 
 def initialize_ellipsoid_detailed(

@@ -258,10 +258,10 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
     if result.objects:
         target = np.mean([o.ellipsoid.center for o in result.objects], axis=0)
     else:
-        from fusion.association import triangulate_rays  # where the optical axes meet
+        from quadric_slam.camera import triangulate_rays  # where the optical axes meet
 
-        target = triangulate_rays(np.stack([c.center for c in cameras.values()])[None],
-                                  np.stack([c.camera_to_world[:3, 2] for c in cameras.values()])[None])[0]
+        target = triangulate_rays(np.stack([c.center for c in cameras.values()]),
+                                  np.stack([c.camera_to_world[:3, 2] for c in cameras.values()]), ridge=1e-12)
     bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target), report=True)
     rec = rerun_log.new_recording()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -377,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
         save_detections(d / "detections.json", detections)
         doc = ellipsoids_document(result, args.refine_poses, "m" if metric else "model",
                                   detections_sha256=file_sha256(d / "detections.json"))
-        atomic_write_json(d / "ellipsoids.json", doc)
+        atomic_write_json(d / "ellipsoids.json", doc, one_line_below=3)  # one line per field of an object
         if report is not None:
             atomic_write_json(d / "report.json", report)
         atomic_write_text(d / "report.md", text)

@@ -108,7 +108,9 @@ def localize_detections(
 ) -> LocalizationResult:
     """Locate the objects seen in ``detections`` (image name -> detections) by ``cameras`` (image name -> Camera).
 
-    ``min_views`` (>= 2): objects seen in fewer views are listed as unlocalized.
+    ``min_views`` (>= 2): objects seen in fewer views are listed as unlocalized (the one views setting,
+    ``localize --min-views``; the association itself builds every track seen in two or more views,
+    ``fusion.association.MIN_TRACK_VIEWS``, so a stricter setting only filters its result).
     ``max_aspect``: a refined ellipsoid whose largest radius exceeds its smallest by
     more than this is implausible (a near-flat disc fitted to ellipses of different
     objects or to false detections) and is listed as unlocalized.

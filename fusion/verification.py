@@ -6,7 +6,8 @@ track is tested against the ellipsoid its own detections fix:
 
 1. **Fit** (tracks with >= 3 views): the closed-form dual-quadric solve
    (:func:`fusion.initialization.initialize_ellipsoid`) from all the track's ellipses.
-2. **Member misfit**: the fitted ellipsoid is projected exactly (``C* = P Q* P^T``) into each member's
+2. **Member misfit**: the fitted ellipsoid is projected exactly (``C* = P Q* P^T``,
+   :mod:`quadric_slam.projection`) into each member's
    view and compared with the detection in the factor's residual space
    (:mod:`quadric_slam.quadric_factor`): ``r = (ctr - ctr_det, S - S_det)`` with ``S = M^(1/2)`` the
    square-root shape matrix, ``|r|`` in pixels (Frobenius on ``S``). The misfit is
@@ -43,6 +44,7 @@ from scipy.spatial import cKDTree
 from quadric_slam.camera import Camera
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.errors import GeometryError
+from quadric_slam.projection import project_dual_quadrics, sqrt_shape
 from quadric_slam.quadric_factor import sqrt_shape_matrix
 
 from .initialization import CameraStack, initialize_ellipsoid
@@ -78,48 +80,19 @@ class VerificationConfig:
     fruit of real detections (recall 71 % against 77 %); 6 px / 0.3 let more false pairs through (precision 0.887)."""
     tangency_rel: float = 0.2
     """Two-view test: discrepancy forgiven regardless of size (the gate is ``tangency_rel + tangency_tol_px / (2 s)``)."""
-    min_views: int = 2
 
 
 # ----------------------------------------------------------------------------- geometry
 
 
-def project_residual_space(camera: Camera, ellipsoids: list[Ellipsoid]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centres (N, 2), square-root shape matrices (N, 2, 2) of the exact images of ``ellipsoids``, and a validity mask.
-
-    ``C* = P Q* P^T`` with ``Q*[3,3] = -1``; an image is valid when ``C*[2,2] < 0`` (centre in front)
-    and the shape matrix ``M = -C*[:2,:2]/C*[2,2] + ctr ctr^T`` is positive definite.
-    """
-    if len(ellipsoids) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
-    q = np.stack([e.dual_quadric() for e in ellipsoids])
-    p = camera.P
-    return _image_parts(p @ q @ p.T)
-
-
-def _image_parts(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centres, square-root shape matrices and validity of dual conics ``C*`` (N, 3, 3) from ``Q*[3,3] = -1``."""
-    g = c[:, 2, 2]
-    valid = g < 0
-    gs = np.where(valid, g, -1.0)
-    ctr = c[:, :2, 2] / gs[:, None]
-    m = -c[:, :2, :2] / gs[:, None, None] + ctr[:, :, None] * ctr[:, None, :]
-    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-    valid &= (det > 0) & (m[:, 0, 0] > 0)
-    delta = np.sqrt(np.where(valid, det, 1.0))
-    tau = np.sqrt(np.where(valid, m[:, 0, 0] + m[:, 1, 1] + 2 * delta, 1.0))
-    s = (m + delta[:, None, None] * np.eye(2)) / tau[:, None, None]
-    return ctr, s, valid
-
-
 def member_residuals(projections: np.ndarray, ellipses: np.ndarray, ellipsoid: Ellipsoid) -> np.ndarray:
     """``|r|`` (N,) in pixels of each detection ``ellipses[k]`` against the ellipsoid's image by ``projections[k]``
-    (N, 3, 4); inf where the ellipsoid has no image."""
-    ctr, s, ok = _image_parts(projections @ ellipsoid.dual_quadric() @ np.swapaxes(projections, 1, 2))
-    d_c = ctr - ellipses[:, :2]
-    d_s = s - sqrt_shape_matrix(np.asarray(ellipses, float))
+    (N, 3, 4); inf where the ellipsoid has no image (the validity rule of :mod:`quadric_slam.projection`)."""
+    image = project_dual_quadrics(projections, ellipsoid.dual_quadric())
+    d_c = image.centre - ellipses[:, :2]
+    d_s = sqrt_shape(image.shape) - sqrt_shape_matrix(np.asarray(ellipses, float))
     r = np.sqrt(np.sum(d_c * d_c, axis=1) + np.sum(d_s * d_s, axis=(1, 2)))
-    return np.where(ok, r, np.inf)
+    return np.where(image.valid, r, np.inf)
 
 
 def misfits(residual_px: np.ndarray, ellipses: np.ndarray, config: VerificationConfig) -> np.ndarray:
@@ -233,7 +206,7 @@ class TrackVerifier:
     def verify(self, tracks: list[dict[int, int]], free: list[np.ndarray]) -> tuple[list[dict[int, int]], list[Ellipsoid | None]]:
         """Repair, merge and test ``tracks``; ``free[v]`` marks the detections open to association.
 
-        Returns the tracks (each with >= ``min_views`` views) and, per track, its fitted ellipsoid
+        Returns the tracks (each with >= 2 views) and, per track, its fitted ellipsoid
         (None for two-view tracks or a failed fit).
         """
         tracks = [dict(t) for t in tracks]
@@ -249,7 +222,7 @@ class TrackVerifier:
         tracks, fits = self._merge(tracks, fits)
         keep_t, keep_e = [], []
         for t, f in zip(tracks, fits):
-            if len(t) < max(self.config.min_views, 2):
+            if len(t) < 2:
                 continue
             if len(t) == 2 and not self._two_view_ok(t):
                 continue

@@ -109,3 +109,22 @@ class Camera:
         pc = self.to_camera(points) @ self.K.T
         return pc[..., :2] / pc[..., 2:3]
 
+
+
+def triangulate_rays(origins: np.ndarray, directions: np.ndarray, weights: np.ndarray | None = None,
+                     ridge: float = 0.0) -> np.ndarray:
+    """Least-squares closest point (..., 3) to rays ``origins + t directions``, batched over leading axes.
+
+    ``origins`` and unit ``directions`` (..., M, 3), metres; ``weights`` (..., M) (default 1; rays of weight 0
+    are ignored). Minimises ``sum_m w_m |(I - d_m d_m^T)(x - o_m)|^2``; ``ridge`` adds ``ridge * I`` to the
+    normal matrix, which keeps a degenerate set of rays (all parallel) solvable at a negligible bias.
+    """
+    o = np.asarray(origins, float)
+    d = np.asarray(directions, float)
+    w = np.ones(o.shape[:-1]) if weights is None else np.asarray(weights, float)
+    proj = np.eye(3) - d[..., :, None] * d[..., None, :]  # (..., M, 3, 3)
+    a = np.einsum("...m,...mij->...ij", w, proj)
+    b = np.einsum("...m,...mij,...mj->...i", w, proj, o)
+    if ridge:
+        a = a + ridge * np.eye(3)
+    return np.linalg.solve(a, b[..., None])[..., 0]

@@ -3,7 +3,8 @@
 An ellipsoid has ``center`` (3, metres), ``radii`` (3, > 0) and ``rotation`` R
 (3x3 proper; column i is the direction of the axis with ``radii[i]``). Its dual
 quadric is ``Q* = T diag(r0^2, r1^2, r2^2, -1) T^T`` with ``T = [[R, c], [0, 1]]``,
-and its image in a camera is the ellipse of the dual conic ``C* = P Q* P^T``.
+and its image in a camera is the ellipse of the dual conic ``C* = P Q* P^T``
+(:mod:`quadric_slam.projection`: the one projection and validity rule).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import numpy as np
 from .camera import Camera
 from .ellipse import dual_conic_to_ellipse
 from .errors import GeometryError
+from .projection import project_dual_quadrics
 
 
 def dual_quadric_from_parts(center: np.ndarray, radii: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -93,16 +95,10 @@ class Ellipsoid:
     def project(self, camera: Camera) -> np.ndarray:
         """The image ellipse ``(cx, cy, a, b, theta)`` of this ellipsoid: ``C* = P Q* P^T``.
 
-        Raises :class:`GeometryError` if the camera centre lies inside the ellipsoid
-        or any part of the ellipsoid is at or behind the camera plane (its outline
-        would not be an ellipse).
+        Raises :class:`GeometryError` when the ellipsoid does not project (the validity rule of
+        :mod:`quadric_slam.projection`: not wholly in front of the camera, e.g. the camera centre inside it).
         """
-        if bool(self.contains(camera.center)):
-            raise GeometryError("the camera centre lies inside the ellipsoid")
-        if self.min_depth(camera) <= 0:
-            raise GeometryError("the ellipsoid is (partly) behind the camera")
-        p = camera.P
-        return dual_conic_to_ellipse(p @ self.dual_quadric() @ p.T)
+        return project_ellipsoids([self], camera)[0]
 
     def surface_points(self, n_u: int = 32, n_v: int = 16) -> np.ndarray:
         """Points on the surface, ``(n_u * n_v, 3)``, on a latitude-longitude grid."""
@@ -113,19 +109,25 @@ class Ellipsoid:
         return self.center + (unit * self.radii) @ self.rotation.T
 
 
+def _not_projecting(ellipsoid: Ellipsoid, camera: Camera) -> GeometryError:
+    """Why an ellipsoid fails the validity rule, as the error to raise."""
+    if bool(ellipsoid.contains(camera.center)):
+        return GeometryError("the camera centre lies inside the ellipsoid")
+    return GeometryError("the ellipsoid is (partly) behind the camera")
+
+
 def project_ellipsoids(ellipsoids: list[Ellipsoid], camera: Camera) -> np.ndarray:
-    """Image ellipses ``(N, 5)`` of many ellipsoids in one camera (same checks as ``Ellipsoid.project``)."""
+    """Image ellipses ``(N, 5)`` of many ellipsoids in one camera: ``C* = P Q* P^T``
+    (:func:`quadric_slam.projection.project_dual_quadrics`). Raises :class:`GeometryError` if one does not
+    project (not wholly in front of the camera)."""
     if not ellipsoids:
         return np.zeros((0, 5))
-    for e in ellipsoids:
-        if bool(e.contains(camera.center)):
-            raise GeometryError("the camera centre lies inside an ellipsoid")
-        if e.min_depth(camera) <= 0:
-            raise GeometryError("an ellipsoid is (partly) behind the camera")
     q = dual_quadric_from_parts(
         np.stack([e.center for e in ellipsoids]),
         np.stack([e.radii for e in ellipsoids]),
         np.stack([e.rotation for e in ellipsoids]),
     )
-    p = camera.P
-    return dual_conic_to_ellipse(p @ q @ p.T)
+    image = project_dual_quadrics(camera.P, q)
+    if not np.all(image.valid):
+        raise _not_projecting(ellipsoids[int(np.argmin(image.valid))], camera)
+    return dual_conic_to_ellipse(image.dual_conic)

@@ -2,10 +2,11 @@
 
 One factor graph holds every object. Object ``i`` has two variables: its pose ``q<i>``
 (``gtsam.Pose3``: rotation R, columns are the axis directions, translation the centre) and its
-log-radii ``r<i>`` (a 3-vector, ``radii = exp(r)``). Each detection is one
-:func:`quadric_slam.quadric_factor.make_quadric_factor` (``C* = P Q* P^T`` compared with the detected
-ellipse in pixels, analytic Jacobians), whitened by the detection's sigma and wrapped in a robust
-kernel. Camera poses are constants by default; with ``refine_poses=True`` each camera that saw
+log-radii ``r<i>`` (a 3-vector, ``radii = exp(r)``). Each detection is compared with the projection
+``C* = P Q* P^T`` (:mod:`quadric_slam.projection`) in pixels, whitened by its sigma and wrapped in a
+robust kernel; all detections of one object sit in one vectorised factor,
+:func:`quadric_slam.quadric_factor.make_object_factor` (analytic Jacobians; the same error and linearised
+system as one :func:`quadric_slam.quadric_factor.make_quadric_factor` per detection). Camera poses are constants by default; with ``refine_poses=True`` each camera that saw
 something becomes a Pose3 variable ``x<j>`` with a ``PriorFactorPose3`` at its input pose.
 
 Objects seen in at most ``radii_prior_max_detections`` (default 2) images get a weak prior on their
@@ -41,9 +42,11 @@ from .camera import Camera
 from .ellipsoid import Ellipsoid
 from .shape_prior import ShapePrior
 from .quadric_factor import (
-    ellipse_residual,
-    make_noise_model,
-    make_quadric_factor,
+    ObjectFactorBatch,
+    ObjectObservations,
+    make_object_factor,
+    measurement_vectors,
+    project_views,
     residual_sigmas,
 )
 
@@ -142,6 +145,51 @@ def _object_covariance(marginals: gtsam.Marginals, i: int, rotation: np.ndarray)
     return _spd_or_none(cov)
 
 
+@dataclass
+class _CameraArrays:
+    """Each camera's ``world_to_camera`` (4x4) and ``K`` (3x3), computed once per solve, by image name."""
+
+    world_to_camera: dict[str, np.ndarray]
+    K: dict[str, np.ndarray]
+
+    @classmethod
+    def of(cls, cameras: dict[str, Camera], names: list[str]) -> "_CameraArrays":
+        return cls({v: cameras[v].world_to_camera for v in names}, {v: np.asarray(cameras[v].K, float) for v in names})
+
+    def stack(self, obs: list[EllipseObservation]) -> tuple[np.ndarray, np.ndarray]:
+        """``world_to_camera`` (N, 4, 4) and ``K`` (N, 3, 3) of the detections' cameras."""
+        return np.stack([self.world_to_camera[o.view] for o in obs]), np.stack([self.K[o.view] for o in obs])
+
+
+def _object_observations(obs: list[EllipseObservation], arrays: _CameraArrays, default_sigma_px: float) -> ObjectObservations:
+    """One object's detections as its factor holds them (cameras, residual-space measurements and sigmas)."""
+    sigmas = np.stack([residual_sigmas(o.ellipse, o.sigma, default_sigma_px) for o in obs])
+    w2c, k_mat = arrays.stack(obs)
+    return ObjectObservations(w2c, k_mat, measurement_vectors(np.stack([o.ellipse for o in obs])), sigmas)
+
+
+def _reprojection_rms(pose: np.ndarray, log_radii: np.ndarray, obs: list[EllipseObservation], arrays: _CameraArrays) -> float:
+    """``sqrt(mean |r|^2)`` (pixels) of the unwhitened residuals; inf if a detection no longer projects."""
+    proj = project_views(pose, log_radii, *arrays.stack(obs))
+    if not proj.valid.all():  # a detection the refined ellipsoid no longer projects into
+        return math.inf
+    r = proj.values - measurement_vectors(np.stack([o.ellipse for o in obs]))
+    return math.sqrt(float(np.mean(np.sum(r * r, axis=1))))
+
+
+def _object_factors(active: list[int], observations: list[list[EllipseObservation]], arrays: _CameraArrays,
+                    default_sigma_px: float, robust: str, robust_k: float,
+                    cam_index: dict[str, int] | None) -> list[gtsam.CustomFactor]:
+    """One factor per object in ``active`` holding all its detections: with variable cameras (``cam_index``
+    given) :func:`make_object_factor` each, else one :class:`ObjectFactorBatch` evaluating them together."""
+    obs = [_object_observations(observations[i], arrays, default_sigma_px) for i in active]
+    if cam_index is None:
+        return ObjectFactorBatch([(_pose_key(i), _radii_key(i)) for i in active], obs, robust, robust_k).factors() if active else []
+    return [make_object_factor(_pose_key(i), _radii_key(i), o, robust, robust_k,
+                               camera_pose_keys=[_camera_key(cam_index[d.view]) for d in observations[i]])
+            for i, o in zip(active, obs)]
+
+
 def refine_ellipsoids(
     initial: list[Ellipsoid],
     observations: list[list[EllipseObservation]],
@@ -199,7 +247,10 @@ def refine_ellipsoids(
             graph.add(gtsam.PriorFactorPose3(key, pose, pose_noise))
 
     active = [i for i, obs in enumerate(observations) if obs]
-    for i in active:
+    arrays = _CameraArrays.of(cameras, used_views)
+    factors = _object_factors(active, observations, arrays, default_sigma_px, robust, robust_k,
+                              cam_index if refine_poses else None)
+    for i, factor in zip(active, factors):
         e = initial[i]
         t = np.eye(4)
         t[:3, :3], t[:3, 3] = e.rotation, e.center
@@ -214,10 +265,7 @@ def refine_ellipsoids(
                     _radii_key(i), log_r, gtsam.noiseModel.Isotropic.Sigma(3, float(log_radii_prior_sigma))
                 )
             )
-        for o in observations[i]:
-            noise = make_noise_model(residual_sigmas(o.ellipse, o.sigma, default_sigma_px), robust, robust_k)
-            ckey = _camera_key(cam_index[o.view]) if refine_poses else None
-            graph.add(make_quadric_factor(_pose_key(i), _radii_key(i), cameras[o.view], o.ellipse, noise, camera_pose_key=ckey))
+        graph.add(factor)
 
     if not active:
         return RefinementResult(
@@ -248,6 +296,7 @@ def refine_ellipsoids(
             c = cameras[v]
             refined_cameras[v] = Camera(c.K, c.width, c.height, m)
 
+    refined_arrays = _CameraArrays.of(refined_cameras, used_views) if refine_poses else arrays
     ellipsoids = list(initial)
     rms = [math.nan] * len(initial)
     poses: dict[int, np.ndarray] = {}
@@ -256,11 +305,7 @@ def refine_ellipsoids(
         log_r = result.atVector(_radii_key(i))
         poses[i] = pose
         ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_r), pose[:3, :3].copy())
-        residuals = [ellipse_residual(pose, log_r, refined_cameras[o.view], o.ellipse) for o in observations[i]]
-        if any(r is None for r in residuals):  # a detection the refined ellipsoid no longer projects into
-            rms[i] = math.inf
-        else:
-            rms[i] = math.sqrt(float(np.mean([r @ r for r in residuals])))
+        rms[i] = _reprojection_rms(pose, log_r, observations[i], refined_arrays)
 
     covariances: list[np.ndarray | None] = [None] * len(initial)
     if compute_covariance:

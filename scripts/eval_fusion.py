@@ -53,6 +53,7 @@ from fusion.report import build_report, read_gt_kinds
 from quadric_slam.camera import Camera
 from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
+from quadric_slam.projection import project_dual_quadrics
 from quadric_slam.scene_io import Detection, atomic_write_json, atomic_write_text, load_ellipsoids, load_poses
 from eval.fusion_scenes import make_scene
 
@@ -62,7 +63,7 @@ def simulate_detections(cameras: dict[str, Camera], gt: list[Ellipsoid], rng: np
     """Detections (no object_id) and their true object index per view (-1: false positive)."""
     dets, truth = {}, {}
     for name, cam in cameras.items():
-        ok = np.array([e.min_depth(cam) > 0 and not bool(e.contains(cam.center)) for e in gt])
+        ok = project_dual_quadrics(cam.P, np.stack([g.dual_quadric() for g in gt])).valid if gt else np.zeros(0, bool)
         e = np.zeros((len(gt), 5))
         if ok.any():
             e[ok] = project_ellipsoids([g for g, k in zip(gt, ok) if k], cam)

@@ -12,8 +12,8 @@ from fusion.association import (
     centre_rays,
     choose_view_pairs,
     project_spheres,
-    triangulate_rays,
 )
+from quadric_slam.camera import triangulate_rays
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
 from eval.fusion_scenes import make_scene
 

@@ -11,11 +11,10 @@ from fusion.initialization import (
     MAX_LINEAR_ASPECT,
     initialize_ellipsoid_detailed,
     projection_maps,
-    triangulate_rays,
     unvech_quadric,
     vech_quadric,
 )
-from quadric_slam.camera import Camera, look_at
+from quadric_slam.camera import Camera, look_at, triangulate_rays
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.errors import GeometryError
 from tests.quadric_slam.quadric_scene import K_DEFAULT, cameras_around, noisy, random_ellipsoid

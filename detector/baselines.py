@@ -37,7 +37,7 @@ half a pixel off against them). The transform's resize of boxes (``u * s``) is
 the one of torchvision; our dataset and inference feed images already at
 ``image_size``, where it is the identity.
 
-:func:`build_detector` builds whichever ``config.architecture`` names.
+:func:`detector.build.build_detector` builds whichever ``config.architecture`` names.
 """
 from __future__ import annotations
 
@@ -53,14 +53,9 @@ from quadric_slam.errors import GeometryError
 
 from .config import ModelConfig
 from .ellipse_roi import FixedScaleRoIAlign
-from .model import (IMAGE_MEAN, IMAGE_STD, InputTransform, _check_targets, backbone_strides, build_backbone, build_model,
-                    build_rpn)
+from .model import IMAGE_MEAN, IMAGE_STD, InputTransform, backbone_strides, build_backbone, build_rpn
 from .mvee import DEFAULT_TOLERANCE, masks_to_ellipses
-
-ELLIPSE_RCNN = "ellipse_rcnn"
-MASK_RCNN_PLUS = "mask_rcnn_plus"
-MASK_RCNN_VISIBLE = "mask_rcnn_visible"
-ARCHITECTURES = (ELLIPSE_RCNN, MASK_RCNN_PLUS, MASK_RCNN_VISIBLE)
+from .targets import check_targets
 
 MASK_THRESHOLD = 0.5  # predicted mask probability -> mask pixel
 MASK_ROI_SIZE = 14  # RoIAlign size of the mask head (torchvision / Matterport default)
@@ -251,7 +246,7 @@ class MaskRCNNEllipseBaseline(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("training mode needs targets")
-            _check_targets(targets, len(images))
+            check_targets(targets, len(images))
             return self.mask_rcnn(images, self.convert_targets(images, targets))
         return [self.add_ellipses(d) for d in self.mask_rcnn(images)]
 
@@ -269,20 +264,10 @@ class MaskRCNNEllipseBaseline(nn.Module):
         return out
 
 
-# ----------------------------------------------------------------------------- dispatcher
+def __getattr__(name: str):
+    """``build_detector`` and the architecture names, formerly here, now in :mod:`detector.build`."""
+    if name in ("build_detector", "ARCHITECTURES", "ELLIPSE_RCNN", "MASK_RCNN_PLUS", "MASK_RCNN_VISIBLE"):
+        from . import build
 
-
-def build_detector(config: ModelConfig) -> nn.Module:
-    """The detector that ``config.architecture`` names, randomly initialised.
-
-    ``"ellipse_rcnn"``: :func:`detector.model.build_model`; ``"mask_rcnn_plus"``:
-    Mask R-CNN+; ``"mask_rcnn_visible"``: Mask R-CNN*.
-    """
-    arch = getattr(config, "architecture", ELLIPSE_RCNN)
-    if arch == ELLIPSE_RCNN:
-        return build_model(config)
-    if arch == MASK_RCNN_PLUS:
-        return MaskRCNNEllipseBaseline(config, "whole")
-    if arch == MASK_RCNN_VISIBLE:
-        return MaskRCNNEllipseBaseline(config, "visible")
-    raise ValueError(f"unknown architecture {arch!r}: expected one of {', '.join(ARCHITECTURES)}")
+        return getattr(build, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -73,7 +73,7 @@ class ModelConfig:
     # which detector: "ellipse_rcnn" (detector.model) or a 2D baseline of detector.baselines:
     # "mask_rcnn_plus" (Mask R-CNN+ : trained on whole objects, ellipse = MVEE of the mask) or
     # "mask_rcnn_visible" (Mask R-CNN*: trained on the visible parts); built by
-    # detector.baselines.build_detector. The baselines use the backbone, FPN, RPN, RoI and
+    # detector.build.build_detector. The baselines use the backbone, FPN, RPN, RoI and
     # inference fields below and ignore the ellipse-stage ones.
     architecture: str = "ellipse_rcnn"
     # backbone and FPN

@@ -9,9 +9,10 @@ Every object is of the one foreground class (label 1). Images without
 annotations are allowed (pure background).
 
 Boxes are converted to ``[x0, y0, x1, y1] = [x, y, x + w, y + h]`` pixels.
-Ellipses are normalised (``a >= b``, theta wrapped). A malformed file raises
-:class:`quadric_slam.errors.InputError` naming the file, the entry
-(``images[3]``, ``annotations[17]``) and the field.
+Ellipses are normalised (``a >= b``, theta wrapped). The file is read and
+validated by :mod:`detector.coco_format` (the one reader of the format): a
+malformed file raises :class:`quadric_slam.errors.InputError` naming the file,
+the entry (``images[3]``, ``annotations[17]``) and the field.
 
 :class:`EllipseDetectionDataset` turns records into model inputs: an image
 tensor ``(3, H, W)`` float in ``[0, 1]`` resized so its longer side is
@@ -22,19 +23,16 @@ memory as uint8 (128 x 128 x 3 = 48 KiB each), so PNGs are decoded once.
 """
 from __future__ import annotations
 
-import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from quadric_slam.ellipse import normalize_ellipses
-from quadric_slam.errors import GeometryError, InputError
-from quadric_slam.json_fields import number as json_number
+from quadric_slam.errors import InputError
 
 from .augment import AugmentParams, Sample, augment_sample
+from .coco_format import EllipseCocoSet, read_ellipse_coco_set
 from .image_io import read_image_rgb
 
 
@@ -46,7 +44,7 @@ CIRCLE_RTOL = 1e-6
 class ImageRecord:
     """One image of a set and its objects (pixels, radians)."""
 
-    image_id: int
+    image_id: int | str
     file_name: str
     path: Path
     width: int
@@ -92,112 +90,47 @@ class ImageRecord:
         return np.moveaxis(mask_utils.decode(rles), -1, 0).astype(bool)  # (H, W, N) -> (N, H, W)
 
 
-def _numbers(value, n: int, file: str, entry: str, fld: str) -> list[float]:
-    if not isinstance(value, (list, tuple)) or len(value) != n:
-        raise InputError(file, entry, fld, f"expected a list of {n} numbers, got {value!r}")
-    return [json_number(v, file, entry, f"{fld}[{i}]") for i, v in enumerate(value)]
-
-
-def _check_segmentation(seg, file: str, entry: str, width: int, height: int):
-    if seg is None or seg == [] or seg == {}:
-        return None
-    if isinstance(seg, list):  # polygons
-        if not all(isinstance(p, list) and len(p) >= 6 and len(p) % 2 == 0 for p in seg):
-            raise InputError(file, entry, "segmentation", "polygons must be lists of >= 3 (x, y) pairs")
-        return seg
-    if not isinstance(seg, dict) or "counts" not in seg or "size" not in seg:
-        raise InputError(file, entry, "segmentation", "expected COCO RLE {size, counts} or polygons")
-    size = seg["size"]
-    if not (isinstance(size, list) and len(size) == 2 and list(size) == [height, width]):
-        raise InputError(file, entry, "segmentation.size", f"expected [{height}, {width}] (the image's [h, w]), got {size!r}")
-    if not isinstance(seg["counts"], (str, list)):
-        raise InputError(file, entry, "segmentation.counts", "expected an RLE string or a list of run lengths")
-    return seg
-
-
 def read_ellipse_coco(annotations_path: str | Path, check_images: bool = True,
                       require_ellipse: bool = True) -> list[ImageRecord]:
     """Read and validate a COCO+ellipse annotations file; records in the file's image order.
 
-    ``check_images`` also checks that every image file exists. With ``require_ellipse=False``
-    an annotation may lack ``ellipse`` (a box-only set such as Pear640): its ellipse row is NaN
+    The file is read and validated by :func:`detector.coco_format.parse_ellipse_coco` (every image
+    with ``file_name``, ``width`` and ``height``, every annotation with ``bbox``). ``check_images``
+    also checks that every image file exists. With ``require_ellipse=False`` an annotation may lack
+    ``ellipse`` (a box-only set such as Pear640): its ellipse row is NaN
     (:attr:`ImageRecord.ellipse_known` is False there). Raises :class:`InputError`.
     """
-    path = Path(annotations_path)
-    file = str(path)
-    if not path.is_file():
-        raise InputError(file, None, None, "no such annotations file")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(file, None, None, f"not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(file, None, None, "expected a JSON object with 'images' and 'annotations'")
-    for key in ("images", "annotations"):
-        if not isinstance(data.get(key), list):
-            raise InputError(file, None, key, "missing or not a list")
-    root = path.parent
+    coco = read_ellipse_coco_set(annotations_path, need_images=True, require_bbox=True,
+                                 require_ellipse=require_ellipse)
+    return records_from_set(coco, check_images)
+
+
+def records_from_set(coco: EllipseCocoSet, check_images: bool = True) -> list[ImageRecord]:
+    """The image records of a set validated with ``need_images`` and ``require_bbox``: boxes as
+    ``[x0, y0, x1, y1] = [x, y, x + w, y + h]`` px, ellipses normalised (NaN rows where absent).
+
+    ``file_name`` is relative to the set's folder, or to its ``images/`` subfolder (as in
+    ``../shared/data/real``). ``check_images``: :class:`InputError` for an image file not found.
+    """
+    root = Path(coco.source).parent
     records: list[ImageRecord] = []
-    by_id: dict[int, int] = {}
-    for i, im in enumerate(data["images"]):
-        entry = f"images[{i}]"
-        if not isinstance(im, dict):
-            raise InputError(file, entry, None, "expected an object")
-        for key in ("id", "file_name", "width", "height"):
-            if key not in im:
-                raise InputError(file, entry, key, "missing")
-        if isinstance(im["id"], bool) or not isinstance(im["id"], int):
-            raise InputError(file, entry, "id", f"expected an integer, got {im['id']!r}")
-        if im["id"] in by_id:
-            raise InputError(file, entry, "id", f"duplicate image id {im['id']}")
-        name = im["file_name"]
-        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
-            raise InputError(file, entry, "file_name", f"expected a relative path inside {root}, got {name!r}")
-        for key in ("width", "height"):
-            if isinstance(im[key], bool) or not isinstance(im[key], int) or im[key] <= 0:
-                raise InputError(file, entry, key, f"expected a positive integer, got {im[key]!r}")
-        ipath = root / name
-        if not ipath.is_file() and (root / "images" / name).is_file():
-            ipath = root / "images" / name  # the real-photo sets name files relative to images/
+    per_image = coco.by_image()
+    for im in coco.images:
+        ipath = root / im.file_name
+        if not ipath.is_file() and (root / "images" / im.file_name).is_file():
+            ipath = root / "images" / im.file_name  # the real-photo sets name files relative to images/
         if check_images and not ipath.is_file():
-            raise InputError(file, entry, "file_name", f"image file not found: {ipath}")
-        by_id[im["id"]] = len(records)
-        records.append(ImageRecord(im["id"], name, ipath, im["width"], im["height"],
-                                   np.zeros((0, 4)), np.zeros((0, 5)), np.zeros(0), [], []))
-    per_image: list[list] = [[] for _ in records]
-    for j, ann in enumerate(data["annotations"]):
-        entry = f"annotations[{j}]"
-        if not isinstance(ann, dict):
-            raise InputError(file, entry, None, "expected an object")
-        for key in ("image_id", "bbox", "ellipse") if require_ellipse else ("image_id", "bbox"):
-            if key not in ann:
-                raise InputError(file, entry, key, "missing")
-        if ann["image_id"] not in by_id:
-            raise InputError(file, entry, "image_id", f"no image with id {ann['image_id']!r}")
-        rec = records[by_id[ann["image_id"]]]
-        x, y, w, h = _numbers(ann["bbox"], 4, file, entry, "bbox")
-        if w <= 0 or h <= 0:
-            raise InputError(file, entry, "bbox", f"width and height must be positive, got {ann['bbox']!r}")
-        if "ellipse" in ann:
-            ell = _numbers(ann["ellipse"], 5, file, entry, "ellipse")
-            try:
-                ell = normalize_ellipses(np.array(ell))
-            except GeometryError as exc:
-                raise InputError(file, entry, "ellipse", str(exc)) from None
-        else:
-            ell = np.full(5, np.nan)
-        vis = json_number(ann["visibility"], file, entry, "visibility") if "visibility" in ann else math.nan
-        if not math.isnan(vis) and not 0.0 <= vis <= 1.0:
-            raise InputError(file, entry, "visibility", f"expected a fraction in [0, 1], got {vis}")
-        seg = _check_segmentation(ann.get("segmentation"), file, entry, rec.width, rec.height)
-        per_image[by_id[ann["image_id"]]].append(([x, y, x + w, y + h], ell, vis, seg, ann.get("id", j)))
-    for rec, anns in zip(records, per_image):
+            raise InputError(coco.source, f"images[{im.index}]", "file_name", f"image file not found: {ipath}")
+        rec = ImageRecord(im.id, im.file_name, ipath, im.width, im.height,
+                          np.zeros((0, 4)), np.zeros((0, 5)), np.zeros(0), [], [])
+        anns = per_image[im.id]
         if anns:
-            rec.boxes = np.array([a[0] for a in anns], float)
-            rec.ellipses = np.array([a[1] for a in anns], float)
-            rec.visibility = np.array([a[2] for a in anns], float)
-            rec.segmentations = [a[3] for a in anns]
-            rec.annotation_ids = [a[4] for a in anns]
+            rec.boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in (a.bbox for a in anns)], float)
+            rec.ellipses = np.array([np.full(5, np.nan) if a.ellipse is None else a.ellipse for a in anns], float)
+            rec.visibility = np.array([a.visibility for a in anns], float)
+            rec.segmentations = [a.segmentation for a in anns]
+            rec.annotation_ids = [a.id for a in anns]
+        records.append(rec)
     return records
 
 

@@ -100,18 +100,23 @@ def encode_ellipses(ellipses: Tensor, squares: Tensor, use_scale: bool = True) -
     ``use_scale=True``: Eq. 7, returns ``(..., 6)`` = ``(delta_x, delta_y, delta_a, delta_b,
     delta_s, delta_Theta)``. ``use_scale=False``: Eq. 6, returns ``(..., 5)`` without ``delta_s``.
     """
+    offsets = _encode(ellipses, squares, visibility_scale(squares, ellipses) if use_scale else None)
+    return offsets if use_scale else torch.cat([offsets[..., :4], offsets[..., 5:]], dim=-1)
+
+
+def _encode(ellipses: Tensor, squares: Tensor, s: Tensor | None) -> Tensor:
+    """The six offsets of Eq. 7 for the visibility ratio ``s``; ``s = None`` holds it at 1, so that
+    ``delta_s = log((1 + 1) / 2) = 0`` and the other five are Eq. 6's."""
     ql = squares[..., 2]
-    s = visibility_scale(squares, ellipses) if use_scale else torch.ones_like(ql)
+    if s is None:
+        s = torch.ones_like(ql)
     dx = s * (ellipses[..., 0] - squares[..., 0]) / ql
     dy = s * (ellipses[..., 1] - squares[..., 1]) / ql
     da = torch.log(2.0 * s * ellipses[..., 2] / ql)
     db = torch.log(2.0 * s * ellipses[..., 3] / ql)
+    ds = torch.log((s + 1.0) / 2.0)
     dt = ellipses[..., 4] / math.pi
-    parts = [dx, dy, da, db]
-    if use_scale:
-        parts.append(torch.log((s + 1.0) / 2.0))
-    parts.append(dt)
-    return torch.stack(parts, dim=-1)
+    return torch.stack([dx, dy, da, db, ds, dt], dim=-1)
 
 
 def decoded_scale(delta_s: Tensor) -> Tensor:
@@ -171,3 +176,35 @@ def offset_sigmas_to_ellipse_sigmas(deltas: Tensor, laplace_scales: Tensor, squa
     s_major = torch.where(swap, s_b, s_a)
     s_minor = torch.where(swap, s_a, s_b)
     return torch.stack([s_cx, s_cy, s_major, s_minor, math.pi * std[..., 5]], dim=-1)
+
+
+class EllipseCoder:
+    """The ellipse offsets of the model, in the six slots of Eq. 7 either way (as torchvision's
+    ``BoxCoder`` is the box-delta coder of its heads).
+
+    ``visibility_scale=True``: Eq. 7, ``delta_s = log((s + 1) / 2)`` with the visibility ratio
+    ``s = Q_l / E_l``. ``False``: the five offsets of Eq. 6 (Fig. 7 (a)-(d)): the ratio is held at
+    ``s = 1``, which is ``delta_s = 0``, in the targets (:meth:`encode`) and in the predictions
+    (:meth:`hold`), so decoding gives ``s' = 2 exp(0) - 1 = 1`` (Eq. 8).
+    """
+
+    def __init__(self, visibility_scale: bool = True):
+        self.visibility_scale = bool(visibility_scale)
+
+    def encode(self, ellipses: Tensor, squares: Tensor) -> Tensor:
+        """Targets ``delta*`` ``(..., 6)`` of whole ellipses ``(..., 5)`` w.r.t. squares Q ``(..., 3)``."""
+        return _encode(ellipses, squares, visibility_scale(squares, ellipses) if self.visibility_scale else None)
+
+    def hold(self, offsets: Tensor) -> Tensor:
+        """Predicted offsets ``(N, 6)`` with ``delta_s`` set to 0 when the ratio is held at 1 (else as given)."""
+        if self.visibility_scale:
+            return offsets
+        return torch.cat([offsets[:, :4], torch.zeros_like(offsets[:, 4:5]), offsets[:, 5:]], dim=1)
+
+    def decode(self, offsets: Tensor, squares: Tensor) -> Tensor:
+        """Ellipses ``(..., 5)`` (px, rad) from held offsets (Eq. 8)."""
+        return decode_ellipses(offsets, squares)
+
+    def sigmas(self, offsets: Tensor, laplace_scales: Tensor, squares: Tensor) -> Tensor:
+        """1-sigma of the decoded ellipses (:func:`offset_sigmas_to_ellipse_sigmas`)."""
+        return offset_sigmas_to_ellipse_sigmas(offsets, laplace_scales, squares)

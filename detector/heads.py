@@ -103,38 +103,51 @@ class EllipseHead(nn.Module):
     ``mask_logits`` (N, 14, 14) when ``occlusion_head``. f_r is the refined 7x7 feature map.
     """
 
-    def __init__(self, config: ModelConfig, channels: int):
+    def __init__(self, channels: int, representation_size: int, roi_size: int, num_classes: int, *,
+                 occlusion_head: bool, attention: bool, concat_ellipse_features: bool, deepparts_patterns: int,
+                 predict_sigma: bool):
+        """``channels``: FPN channels C of f_r; ``representation_size``: width of f_e and f_c;
+        ``roi_size``: side of the small (7x7) RoI f_r; the switches as :class:`detector.config.ModelConfig`."""
         super().__init__()
-        self.config = config
-        rep = config.representation_size
-        size7 = config.ellipse_roi_sizes[1]
-        self.unet = OcclusionUNet(channels, with_decoder=config.occlusion_head)
+        self.occlusion_head = bool(occlusion_head)
+        self.concat_ellipse_features = bool(concat_ellipse_features)
+        rep = representation_size
+        size7 = roi_size
+        self.unet = OcclusionUNet(channels, with_decoder=occlusion_head)
         latent = self.unet.latent_dim
         # ellipse regressor: f_l -> f_e -> offsets
         self.ellipse_mlp = nn.Sequential(linear_bn_relu(latent, rep), linear_bn_relu(rep, rep))
         self.offsets = nn.Linear(rep, 6)
-        self.log_scales = nn.Linear(rep, 6) if config.predict_sigma else None
+        self.log_scales = nn.Linear(rep, 6) if predict_sigma else None
         # visible-part attention w_r: from f_l (learned partial visibility) with the occlusion
         # head, from the squeezed f_r (SENet+) without it
-        if config.attention:
-            att_in = latent if config.occlusion_head else channels
+        if attention:
+            att_in = latent if occlusion_head else channels
             self.attention = nn.Sequential(linear_bn_relu(att_in, max(channels // 4, 8)),
                                            nn.Linear(max(channels // 4, 8), channels))
         else:
             self.attention = None
-        if config.deepparts_patterns > 0:
-            self.fc_head = DeepPartsScorer(channels, size7, config.deepparts_patterns, rep)
+        if deepparts_patterns > 0:
+            self.fc_head = DeepPartsScorer(channels, size7, deepparts_patterns, rep)
         else:
             # f_o -> f_c: a 1x1 channel reduction, then an MLP layer
             self.fc_head = nn.Sequential(conv_bn_relu(channels, 16, k=1), nn.Flatten(1),
                                          linear_bn_relu(16 * size7 * size7, rep))
-        cls_in = 2 * rep if config.concat_ellipse_features else rep
-        self.cls_score = nn.Linear(cls_in, config.num_classes)
+        cls_in = 2 * rep if concat_ellipse_features else rep
+        self.cls_score = nn.Linear(cls_in, num_classes)
         nn.init.normal_(self.offsets.weight, std=0.001)
         nn.init.zeros_(self.offsets.bias)
         if self.log_scales is not None:
             nn.init.normal_(self.log_scales.weight, std=0.001)
             nn.init.constant_(self.log_scales.bias, -2.0)
+
+    @classmethod
+    def from_config(cls, config: ModelConfig, channels: int) -> "EllipseHead":
+        """The head that ``config`` describes, over FPN features of ``channels`` channels."""
+        return cls(channels, config.representation_size, config.ellipse_roi_sizes[1], config.num_classes,
+                   occlusion_head=config.occlusion_head, attention=config.attention,
+                   concat_ellipse_features=config.concat_ellipse_features,
+                   deepparts_patterns=config.deepparts_patterns, predict_sigma=config.predict_sigma)
 
     def forward(self, f14: Tensor, f7: Tensor) -> dict[str, Tensor]:
         latent, mask_logits = self.unet(f14, f7)
@@ -146,12 +159,12 @@ class EllipseHead(nn.Module):
             out["mask_logits"] = mask_logits
         f_r = f7
         if self.attention is not None:
-            att_in = latent if self.config.occlusion_head else f_r.mean(dim=(2, 3))
+            att_in = latent if self.occlusion_head else f_r.mean(dim=(2, 3))
             w_r = torch.sigmoid(self.attention(att_in))
             f_o = w_r[:, :, None, None] * f_r  # channel-wise re-weighting
         else:
             f_o = f_r
         f_c = self.fc_head(f_o)
-        cls_in = torch.cat([f_c, f_e], dim=1) if self.config.concat_ellipse_features else f_c
+        cls_in = torch.cat([f_c, f_e], dim=1) if self.concat_ellipse_features else f_c
         out["class_logits"] = self.cls_score(cls_in)
         return out

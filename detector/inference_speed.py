@@ -50,7 +50,7 @@ def fold_resnet_batch_norms(body: nn.Module) -> int:
 
 def prepare_for_inference(model: nn.Module) -> nn.Module:
     """``model`` in eval mode with its ResNet's BatchNorms folded and its weights channels_last
-    (in place; also returned). Any detector of :func:`detector.baselines.build_detector`."""
+    (in place; also returned). Any detector of :func:`detector.build.build_detector`."""
     model.eval()
     owner = getattr(model, "mask_rcnn", model)
     body = getattr(getattr(owner, "backbone", None), "body", None)

@@ -28,10 +28,11 @@ from torchvision.ops import batched_nms, clip_boxes_to_image
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from .config import ModelConfig
-from .ellipse_coder import boxes_to_squares, decode_ellipses, encode_ellipses, offset_sigmas_to_ellipse_sigmas
+from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
 from .heads import EllipseHead, RefinementBoxHead
 from .losses import ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss, occlusion_loss
+from .targets import check_targets
 
 IMAGE_MEAN = [0.485, 0.456, 0.406]
 IMAGE_STD = [0.229, 0.224, 0.225]
@@ -91,18 +92,43 @@ def build_rpn(config: ModelConfig, channels: int, num_levels: int) -> RegionProp
 class EllipseRoIHeads(RoIHeads):
     """torchvision RoIHeads (sampling, box coder, fastrcnn_loss) extended by the ellipse stage."""
 
-    def __init__(self, config: ModelConfig, channels: int, featmap_names: list[str]):
+    def __init__(self, box_roi_pool: FixedScaleRoIAlign, box_head: RefinementBoxHead, square_pool: SquareRoIAlign,
+                 ellipse_head: EllipseHead, coder: EllipseCoder, *, refine_region: bool, angle_rectification: bool,
+                 ellipse_loss_weight: float, occlusion_loss_weight: float, score_logit_shift: float,
+                 box_batch_size_per_image: int, score_thresh: float, nms_thresh: float, detections_per_img: int):
+        """``box_roi_pool`` / ``box_head``: the feature-region refinement on the proposals' RoIs;
+        ``square_pool``: RoIAlign over the extended squares Q (or the resized boxes); ``coder``: the
+        ellipse offsets (six, or five with delta_s held at 0). ``refine_region`` (R): the ellipse
+        stage pools the refined visible box, else the proposal. ``angle_rectification``: rho of
+        Eq. 10 in L_e. The loss weights multiply L_e and L_occl; ``score_logit_shift`` is the
+        calibration of the score sigmoid(z - shift); the rest are torchvision's RoIHeads settings."""
+        super().__init__(box_roi_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
+                         batch_size_per_image=box_batch_size_per_image, positive_fraction=0.25,
+                         bbox_reg_weights=None, score_thresh=score_thresh, nms_thresh=nms_thresh,
+                         detections_per_img=detections_per_img)
+        self.square_pool = square_pool
+        self.ellipse_head = ellipse_head
+        self.coder = coder
+        self.refine_region = bool(refine_region)
+        self.angle_rectification = bool(angle_rectification)
+        self.ellipse_loss_weight = float(ellipse_loss_weight)
+        self.occlusion_loss_weight = float(occlusion_loss_weight)
+        self.score_logit_shift = float(score_logit_shift)
+
+    @classmethod
+    def from_config(cls, config: ModelConfig, channels: int, featmap_names: list[str]) -> "EllipseRoIHeads":
+        """The RoI heads that ``config`` describes, over FPN maps ``featmap_names`` of ``channels`` channels."""
         strides = backbone_strides(config)
         box_pool = FixedScaleRoIAlign(featmap_names, config.box_roi_size, 2, strides)
         box_head = RefinementBoxHead(channels, config.box_roi_size, config.representation_size, config.num_classes)
-        super().__init__(box_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
-                         batch_size_per_image=config.box_batch_size_per_image, positive_fraction=0.25,
-                         bbox_reg_weights=None, score_thresh=config.score_thresh, nms_thresh=config.nms_thresh,
-                         detections_per_img=config.detections_per_img)
-        self.config = config
-        self.square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding, strides,
-                                          square=config.feature_region == "extended_square")
-        self.ellipse_head = EllipseHead(config, channels)
+        square_pool = SquareRoIAlign(featmap_names, config.ellipse_roi_sizes, config.zero_padding, strides,
+                                     square=config.feature_region == "extended_square")
+        return cls(box_pool, box_head, square_pool, EllipseHead.from_config(config, channels),
+                   EllipseCoder(config.visibility_scale), refine_region=config.refine_region,
+                   angle_rectification=config.angle_rectification, ellipse_loss_weight=config.ellipse_loss_weight,
+                   occlusion_loss_weight=config.occlusion_loss_weight, score_logit_shift=config.score_logit_shift,
+                   box_batch_size_per_image=config.box_batch_size_per_image, score_thresh=config.score_thresh,
+                   nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
                       image_shapes: list[tuple[int, int]]) -> list[Tensor]:
@@ -122,13 +148,10 @@ class EllipseRoIHeads(RoIHeads):
             proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
         box_regression = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
         refined = self.refined_boxes(box_regression, proposals, image_shapes)
-        regions = refined if self.config.refine_region else [p.detach() for p in proposals]
+        regions = refined if self.refine_region else [p.detach() for p in proposals]
         (f14, f7), squares_xyxy = self.square_pool(features, regions, image_shapes)
         out = self.ellipse_head(f14, f7)
-        if not self.config.visibility_scale:
-            # the five offsets of Eq. 6: delta_s held at 0, i.e. s' = 2 exp(0) - 1 = 1 (Eq. 8)
-            out["offsets"] = torch.cat([out["offsets"][:, :4], torch.zeros_like(out["offsets"][:, 4:5]),
-                                        out["offsets"][:, 5:]], dim=1)
+        out["offsets"] = self.coder.hold(out["offsets"])
         all_regions = torch.cat(regions)
         squares = boxes_to_squares(all_regions)
 
@@ -141,23 +164,20 @@ class EllipseRoIHeads(RoIHeads):
             # circles (a == b) have no angle: their delta_Theta term is left out of L_e and L_sigma
             pos = pos[ell_known[pos]]
             gt_pos = gt_ell[pos]
-            target_offsets = encode_ellipses(gt_pos, squares[pos], use_scale=self.config.visibility_scale)
-            if not self.config.visibility_scale:
-                target_offsets = torch.cat([target_offsets[:, :4], torch.zeros_like(target_offsets[:, :1]),
-                                            target_offsets[:, 4:]], dim=1)
+            target_offsets = self.coder.encode(gt_pos, squares[pos])
             pred_offsets = out["offsets"][pos]
             term_mask = torch.ones_like(target_offsets, dtype=torch.bool)
             term_mask[:, -1] = angle_known[pos]
             n = labels_all.numel()
-            rectify = self.config.angle_rectification
+            rectify = self.angle_rectification
             losses = {"loss_classifier": loss_cls, "loss_box_reg": loss_box,
-                      "loss_ellipse": self.config.ellipse_loss_weight * ellipse_regression_loss(
+                      "loss_ellipse": self.ellipse_loss_weight * ellipse_regression_loss(
                           pred_offsets, target_offsets, n, rectify, term_mask)}
             if "mask_logits" in out:
-                size = self.config.ellipse_roi_sizes[0]
-                grid = squares_xyxy if self.config.feature_region == "extended_square" else all_regions
+                size = self.square_pool.output_sizes[0]
+                grid = squares_xyxy if self.square_pool.square else all_regions
                 mask_t = visible_ellipse_targets(gt_pos, all_regions[pos], grid[pos], size)
-                losses["loss_occlusion"] = self.config.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
+                losses["loss_occlusion"] = self.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
             if "laplace_scales" in out:
                 resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
                 losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n, term_mask)
@@ -168,10 +188,9 @@ class EllipseRoIHeads(RoIHeads):
                     squares: Tensor) -> list[dict[str, Tensor]]:
         logits = out["class_logits"]
         # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
-        scores = torch.sigmoid(logits[:, 1] - logits[:, 0] - self.config.score_logit_shift)
-        ellipses = decode_ellipses(out["offsets"], squares)
-        sigmas = (offset_sigmas_to_ellipse_sigmas(out["offsets"], out["laplace_scales"], squares)
-                  if "laplace_scales" in out else None)
+        scores = torch.sigmoid(logits[:, 1] - logits[:, 0] - self.score_logit_shift)
+        ellipses = self.coder.decode(out["offsets"], squares)
+        sigmas = self.coder.sigmas(out["offsets"], out["laplace_scales"], squares) if "laplace_scales" in out else None
         counts = [len(r) for r in regions]
         results = []
         start = 0
@@ -212,28 +231,6 @@ def matched_ellipse_targets(targets: list[dict[str, Tensor]], matched_idxs: list
     return torch.cat(ell), torch.cat(known), torch.cat(angle)
 
 
-def _check_targets(targets: list[dict[str, Tensor]], n_images: int) -> None:
-    if len(targets) != n_images:
-        raise ValueError(f"got {len(targets)} targets for {n_images} images")
-    for i, t in enumerate(targets):
-        for key, width in (("boxes", 4), ("ellipses", 5)):
-            if key not in t:
-                raise ValueError(f"target {i}: missing {key!r}")
-            v = t[key]
-            if v.ndim != 2 or v.shape[1] != width:
-                raise ValueError(f"target {i}: {key!r} must be (N, {width}), got {tuple(v.shape)}")
-        if t["boxes"].shape[0] != t["ellipses"].shape[0]:
-            raise ValueError(f"target {i}: {t['boxes'].shape[0]} boxes but {t['ellipses'].shape[0]} ellipses")
-        b = t["boxes"]
-        if b.numel() and bool(((b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])).any()):
-            raise ValueError(f"target {i}: degenerate box (x1 <= x0 or y1 <= y0)")
-        if t["ellipses"].numel() and bool((t["ellipses"][:, 2:4] <= 0).any()):
-            raise ValueError(f"target {i}: ellipse axes must be positive")
-        for key in ("ellipse_known", "angle_known"):
-            if key in t and (t[key].dtype != torch.bool or t[key].shape != t["boxes"].shape[:1]):
-                raise ValueError(f"target {i}: {key!r} must be a (N,) bool tensor")
-
-
 def _scale_ellipses(e: Tensor, rx: float, ry: float) -> Tensor:
     """Ellipses under an image rescale by (rx, ry) (uniform up to rounding: axes by sqrt(rx ry))."""
     r = (rx * ry) ** 0.5
@@ -253,8 +250,30 @@ class EllipseRCNN(nn.Module):
       ``predict_sigma``; all in the input image's pixels.
     """
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig | None = None, *, transform: InputTransform | None = None,
+                 backbone: BackboneWithFPN | None = None, rpn: RegionProposalNetwork | None = None,
+                 roi_heads: EllipseRoIHeads | None = None):
+        """Either ``EllipseRCNN(config)`` (the parts :meth:`parts_from_config` builds) or the explicit
+        parts (Detectron2's ``@configurable`` in both forms). ``config`` is kept only as the record
+        of what was built (weights files store it); ``forward`` never reads it."""
         super().__init__()
+        parts = {"transform": transform, "backbone": backbone, "rpn": rpn, "roi_heads": roi_heads}
+        if all(v is None for v in parts.values()):
+            if config is None:
+                raise ValueError("EllipseRCNN needs a ModelConfig or its parts")
+            parts = self.parts_from_config(config)
+        elif any(v is None for v in parts.values()):
+            raise ValueError(f"EllipseRCNN needs all four parts, missing {[k for k, v in parts.items() if v is None]}")
+        self.config = config
+        self.transform = parts["transform"]
+        self.backbone = parts["backbone"]
+        self.rpn = parts["rpn"]
+        self.roi_heads = parts["roi_heads"]
+
+    @staticmethod
+    def parts_from_config(config: ModelConfig) -> dict[str, nn.Module]:
+        """The parts of Ellipse R-CNN as ``config`` describes them, randomly initialised (no weights
+        are downloaded): ``transform``, ``backbone``, ``rpn``, ``roi_heads``."""
         if config.num_classes != 2:
             raise ValueError("Ellipse R-CNN here detects one object class: num_classes must be 2")
         if len(config.ellipse_roi_sizes) != 2:
@@ -262,17 +281,22 @@ class EllipseRCNN(nn.Module):
         big, small = config.ellipse_roi_sizes
         if big != 2 * small:
             raise ValueError(f"ellipse_roi_sizes must be (2n, n) for the U-Net, got {config.ellipse_roi_sizes}")
-        self.config = config
-        self.transform = InputTransform(config.image_size)
-        self.backbone, names = build_backbone(config)
-        self.rpn = build_rpn(config, config.fpn_channels, len(names) + 1)
-        self.roi_heads = EllipseRoIHeads(config, config.fpn_channels, names)
+        transform = InputTransform(config.image_size)
+        backbone, names = build_backbone(config)
+        rpn = build_rpn(config, config.fpn_channels, len(names) + 1)
+        roi_heads = EllipseRoIHeads.from_config(config, config.fpn_channels, names)
+        return {"transform": transform, "backbone": backbone, "rpn": rpn, "roi_heads": roi_heads}
+
+    @classmethod
+    def from_config(cls, config: ModelConfig) -> "EllipseRCNN":
+        """Ellipse R-CNN as ``config`` describes it, randomly initialised."""
+        return cls(config, **cls.parts_from_config(config))
 
     def forward(self, images: list[Tensor], targets: list[dict[str, Tensor]] | None = None):
         if self.training:
             if targets is None:
                 raise ValueError("training mode needs targets")
-            _check_targets(targets, len(images))
+            check_targets(targets, len(images))
         original_sizes = [tuple(img.shape[-2:]) for img in images]
         image_list, targets_t = self.transform(images, targets)
         ratios = [(s[1] / o[1], s[0] / o[0]) for s, o in zip(image_list.image_sizes, original_sizes)]
@@ -293,5 +317,6 @@ class EllipseRCNN(nn.Module):
 
 
 def build_model(config: ModelConfig) -> EllipseRCNN:
-    """Ellipse R-CNN with random initialisation (no pretrained weights are downloaded)."""
-    return EllipseRCNN(config)
+    """Ellipse R-CNN with random initialisation (no pretrained weights are downloaded); every
+    architecture: :func:`detector.build.build_detector`."""
+    return EllipseRCNN.from_config(config)

@@ -256,7 +256,7 @@ TRANSFERABLE_MODULES = ("backbone", "rpn")
 
 
 def detector_part(model: torch.nn.Module, name: str) -> torch.nn.Module:
-    """The ``backbone`` or ``rpn`` module of any detector of :func:`detector.baselines.build_detector`."""
+    """The ``backbone`` or ``rpn`` module of any detector of :func:`detector.build.build_detector`."""
     if name not in TRANSFERABLE_MODULES:
         raise ValueError(f"init_modules: unknown part {name!r} (one of {', '.join(TRANSFERABLE_MODULES)})")
     owner = getattr(model, "mask_rcnn", model)
@@ -280,7 +280,7 @@ def init_from_weights(model: torch.nn.Module, path: str | Path, config, modules:
                              f"{config.architecture!r} (set init_modules to transfer only the backbone and RPN)")
         load_state_into(model, weights)
         return
-    from .baselines import build_detector
+    from .build import build_detector
 
     source = build_detector(weights.config)
     load_state_into(source, weights)
@@ -330,8 +330,9 @@ def augment_params(cfg: TrainConfig) -> AugmentParams | None:
                          max_rotation_deg=cfg.max_rotation_deg, max_shift_frac=cfg.max_shift_frac)
 
 
-class _StopFlag:
-    """SIGINT / SIGTERM set a flag; the loop checkpoints and stops after the iteration in flight."""
+class StopFlag:
+    """SIGINT / SIGTERM set a flag (in the main thread); the loop checkpoints and stops after the
+    iteration in flight. A second signal stops at once (``KeyboardInterrupt``)."""
 
     def __init__(self):
         self.stop = False
@@ -378,21 +379,9 @@ def _finite_or_none(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set: str | Path | None = None,
-          resume: bool = False, max_iters: int | None = None, device: str | None = None,
-          stop_after: int | None = None, progress: bool = True) -> dict:
-    """Train (or resume) into ``out_dir``; returns a summary dict.
-
-    ``max_iters`` overrides the iteration budget (the schedule is laid out over it);
-    ``stop_after`` stops at that iteration with a checkpoint, the schedule unchanged
-    (resume later with ``resume=True``). On CPU ``torch.set_num_threads`` gets ``OMP_NUM_THREADS`` when set, else
-    every core (shared among a node's processes under torchrun).
-    """
-    from .baselines import build_detector
-    from .weights_io import save_weights
-
-    dist_info = init_distributed()
-    out_dir = Path(out_dir)
+def setup_device(device: str | None, dist_info: DistInfo) -> torch.device:
+    """The training device: ``device``, else CUDA when available (this process's GPU under torchrun),
+    else the CPU with ``OMP_NUM_THREADS`` threads when set, else every core shared among a node's processes."""
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
@@ -404,7 +393,13 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
         threads = int(omp) if omp.isdigit() and int(omp) > 0 else \
             (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
         torch.set_num_threads(max(1, threads))
-    ckpt_path = out_dir / CHECKPOINT_NAME
+    return dev
+
+
+def checkpoint_to_resume(cfg: TrainConfig, ckpt_path: Path, resume: bool, dist_info: DistInfo) -> dict | None:
+    """The checkpoint a resumed run continues from (None for a fresh run). InputError when it was made
+    with another training config (but for :data:`RESUME_FREE_FIELDS`), or when a fresh run would
+    overwrite a run folder's checkpoint."""
     ckpt = load_checkpoint(ckpt_path) if resume else None
     if ckpt is not None:
         saved, now = (_resume_relevant(d) for d in (ckpt["train_config"], cfg.to_dict()))
@@ -414,52 +409,287 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
                              f"the checkpoint was made with a different training config (fields {diff}); "
                              "resume with the same --config (only the budget and logging may change)")
     if ckpt is None and resume is False and ckpt_path.exists() and dist_info.is_main:
-        raise InputError(str(ckpt_path), None, None, "the run folder already holds a checkpoint: pass --resume or use a new --out")
+        raise InputError(str(ckpt_path), None, None,
+                         "the run folder already holds a checkpoint: pass --resume or use a new --out")
+    return ckpt
+
+
+def total_iterations(cfg: TrainConfig, iters_per_epoch: int, max_iters: int | None = None) -> int:
+    """The iteration budget: ``max_iters`` (the command line), else ``cfg.max_iters``, else ``epochs`` epochs."""
+    if max_iters:
+        return int(max_iters)
+    return int(cfg.max_iters) if cfg.max_iters > 0 else int(cfg.epochs) * iters_per_epoch
+
+
+def build_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """SGD with momentum (the paper) or AdamW over the trainable parameters, weight decay only on
+    weights of two or more dimensions (none on norms and biases)."""
+    decay, no_decay = [], []
+    for _, p in model.named_parameters():
+        if p.requires_grad:
+            (no_decay if p.ndim <= 1 else decay).append(p)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=cfg.lr)
+    raise InputError("(training config)", None, "optimizer", f"expected \"sgd\" or \"adamw\", got {cfg.optimizer!r}")
+
+
+@dataclass
+class TrainState:
+    """What one training step changes and a checkpoint holds: the model (unwrapped), optimizer,
+    LR schedule (``schedule`` is the factor of iteration ``it``, ``scheduler`` applies it), grad
+    scaler, the number of iterations done and of steps skipped for a non-finite loss."""
+
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    schedule: WarmupStepLR
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+    iteration: int = 0
+    skipped: int = 0
+
+
+def build_train_state(cfg: TrainConfig, model: torch.nn.Module, total: int, use_amp: bool) -> TrainState:
+    """Optimizer, schedule over ``total`` iterations and grad scaler (enabled with ``use_amp``) for ``model``."""
+    optimizer = build_optimizer(cfg, model)
+    schedule = WarmupStepLR(total, cfg.warmup_iters, cfg.warmup_factor, cfg.lr_steps, cfg.lr_gamma)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    return TrainState(model, optimizer, schedule, scheduler, scaler)
+
+
+def restore_train_state(state: TrainState, ckpt: dict, rank: int = 0) -> None:
+    """Resume ``state`` from a checkpoint: tensors, optimizer, scheduler, scaler, this rank's RNG
+    states and the iteration; the LR is that of ``state.schedule`` (the budget may have changed)."""
+    state.model.load_state_dict(ckpt["model"])
+    state.optimizer.load_state_dict(ckpt["optimizer"])
+    state.scheduler.load_state_dict(ckpt["scheduler"])
+    state.scheduler.lr_lambdas[0] = state.schedule  # the budget may have been changed by --max-iters
+    state.scaler.load_state_dict(ckpt["scaler"])
+    set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+    state.iteration = int(ckpt["iteration"])
+    for g in state.optimizer.param_groups:
+        g["lr"] = g["initial_lr"] * state.schedule(state.iteration)
+
+
+def write_checkpoint(path: Path, state: TrainState, cfg: TrainConfig, total: int, dist_info: DistInfo) -> None:
+    """``RUN_DIR/checkpoint.pt`` of ``state`` (rank 0 writes; every rank's RNG states are gathered)."""
+    states = rng_state()
+    if dist_info.world_size > 1:
+        import torch.distributed as dist
+
+        gathered = [None] * dist_info.world_size
+        dist.all_gather_object(gathered, states)
+        states = gathered
+    if dist_info.is_main:
+        save_checkpoint(path, iteration=state.iteration, total_iters=total, train_config=cfg.to_dict(),
+                        world_size=dist_info.world_size, model=state.model.state_dict(),
+                        optimizer=state.optimizer.state_dict(), scheduler=state.scheduler.state_dict(),
+                        scaler=state.scaler.state_dict(), rng=states)
+
+
+def train_step(state: TrainState, train_model: torch.nn.Module, images: list[torch.Tensor], targets: list[dict],
+               device: torch.device, use_amp: bool = False, grad_clip_norm: float = 0.0) -> tuple[torch.Tensor, dict]:
+    """One iteration: forward (autocast float16 with ``use_amp``), backward and optimizer step when the
+    total loss is finite (else the step is skipped and counted), gradient-norm clipping when
+    ``grad_clip_norm > 0``, then the LR schedule steps. ``train_model`` is ``state.model`` or its DDP
+    wrapper. Returns the total loss and each loss as a float."""
+    images = [im.to(device, non_blocking=True) for im in images]
+    targets = [{k: v.to(device, non_blocking=True) for k, v in t.items()} for t in targets]
+    with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
+        losses = train_model(images, targets)
+        loss = sum(losses.values())
+    if torch.isfinite(loss):
+        state.scaler.scale(loss).backward()
+        if grad_clip_norm > 0:
+            state.scaler.unscale_(state.optimizer)
+            torch.nn.utils.clip_grad_norm_(state.model.parameters(), grad_clip_norm)
+        state.scaler.step(state.optimizer)
+        state.scaler.update()
+    else:
+        state.skipped += 1
+    state.optimizer.zero_grad(set_to_none=True)
+    state.scheduler.step()
+    state.iteration += 1
+    return loss, {k: float(v.detach()) for k, v in losses.items()}
+
+
+# ----------------------------------------------------------------------------- the loop and its hooks
+
+
+class TrainHook:
+    """A hook of :class:`Trainer` (Detectron2's ``HookBase``): called before the first step, after
+    every step (in the order the hooks are given) and after the loop."""
+
+    def before_train(self, trainer: "Trainer") -> None:
+        pass
+
+    def after_step(self, trainer: "Trainer", loss: torch.Tensor, losses: dict[str, float]) -> None:
+        pass
+
+    def after_train(self, trainer: "Trainer") -> None:
+        pass
+
+
+class ProgressHook(TrainHook):
+    """A tqdm bar on stderr (rank 0) with the losses; validation lines are written through it."""
+
+    def before_train(self, trainer: "Trainer") -> None:
+        from tqdm import tqdm
+
+        trainer.bar = tqdm(total=trainer.total, initial=trainer.state.iteration, desc="train", dynamic_ncols=True,
+                           file=sys.stderr)
+
+    def after_step(self, trainer: "Trainer", loss: torch.Tensor, losses: dict[str, float]) -> None:
+        trainer.bar.update(1)
+        trainer.bar.set_postfix({"loss": f"{float(loss.detach()):.3f}",
+                                 **{k.replace("loss_", ""): f"{v:.3f}" for k, v in losses.items()}}, refresh=False)
+
+    def after_train(self, trainer: "Trainer") -> None:
+        trainer.bar.close()
+
+
+class LogHook(TrainHook):
+    """A ``{"type": "train", ...}`` line of ``log.jsonl`` every ``log_every`` iterations and at the
+    stop: LR, total and per-term losses (non-finite as null), seconds per iteration since the last
+    line, images per second (all processes), steps skipped so far."""
+
+    def __init__(self, log_path: Path, log_every: int, images_per_iter: int, iters_per_epoch: int):
+        self.log_path, self.log_every = log_path, int(log_every)
+        self.images_per_iter, self.iters_per_epoch = int(images_per_iter), int(iters_per_epoch)
+
+    def before_train(self, trainer: "Trainer") -> None:
+        self.t_last, self.it_last = time.perf_counter(), trainer.state.iteration
+
+    def after_step(self, trainer: "Trainer", loss: torch.Tensor, losses: dict[str, float]) -> None:
+        it = trainer.state.iteration
+        if not (it % self.log_every == 0 or it == trainer.stop_at):
+            return
+        now = time.perf_counter()
+        spi = (now - self.t_last) / max(1, it - self.it_last)
+        self.t_last, self.it_last = now, it
+        _append_log(self.log_path, _finite_or_none({
+            "type": "train", "iter": it, "epoch": (it - 1) // self.iters_per_epoch,
+            "lr": trainer.state.optimizer.param_groups[0]["lr"], "loss": float(loss.detach()),
+            "losses": _finite_or_none(losses), "sec_per_iter": spi,
+            "images_per_sec": self.images_per_iter / spi if spi > 0 else None,
+            "skipped_nonfinite": trainer.state.skipped}))
+
+
+class ValidationHook(TrainHook):
+    """The 2D metrics of the model on the validation set (:func:`validate`) every ``every`` iterations
+    and at the end of the budget, as a ``{"type": "val", ...}`` line of ``log.jsonl``; the last are
+    ``trainer.last_val``."""
+
+    def __init__(self, log_path: Path, val_data: EllipseDetectionDataset, model_config, device: torch.device,
+                 every: int, max_images: int):
+        self.log_path, self.val_data, self.model_config, self.device = log_path, val_data, model_config, device
+        self.every, self.max_images = int(every), int(max_images)
+
+    def after_step(self, trainer: "Trainer", loss: torch.Tensor, losses: dict[str, float]) -> None:
+        it = trainer.state.iteration
+        if not (it % self.every == 0 or it == trainer.total):
+            return
+        trainer.last_val = validate(trainer.state.model, self.val_data, self.model_config, self.device, self.max_images)
+        _append_log(self.log_path, {"type": "val", "iter": it, "n_images": min(len(self.val_data), self.max_images),
+                                    "metrics": trainer.last_val})
+        if trainer.bar is not None:
+            trainer.bar.write(f"iter {it}: val AP_star {trainer.last_val.get('AP_star')}  "
+                              f"AP@0.75 {trainer.last_val.get('AP@0.75')}")
+
+
+def stop_requested(flag: bool, dist_info: DistInfo, device: torch.device) -> bool:
+    """Whether to stop now: this process's signal flag, or, with several processes, any process's."""
+    if dist_info.world_size <= 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.all_reduce(t)
+    return bool(t.item() > 0)
+
+
+class Trainer:
+    """The loop (Detectron2's ``TrainerBase``): for each batch one :func:`train_step`, the hooks'
+    ``after_step``, then a checkpoint every ``checkpoint_every`` iterations, at ``stop_at`` and on a
+    signal (SIGINT / SIGTERM, :class:`StopFlag`), after which the loop stops."""
+
+    def __init__(self, state: TrainState, train_model: torch.nn.Module, cfg: TrainConfig, device: torch.device,
+                 use_amp: bool, total: int, stop_at: int, checkpoint_path: Path, dist_info: DistInfo,
+                 hooks: Sequence[TrainHook] = ()):
+        self.state, self.train_model, self.cfg, self.device, self.use_amp = state, train_model, cfg, device, use_amp
+        self.total, self.stop_at, self.checkpoint_path, self.dist_info = total, stop_at, checkpoint_path, dist_info
+        self.hooks = list(hooks)
+        self.bar = None  # the progress bar, when a ProgressHook made one
+        self.last_val: dict | None = None
+        self.interrupted = False
+
+    def checkpoint(self) -> None:
+        write_checkpoint(self.checkpoint_path, self.state, self.cfg, self.total, self.dist_info)
+
+    def run(self, batches) -> None:
+        """Train on ``batches`` (``(images, targets)`` of iterations ``state.iteration .. stop_at - 1``)."""
+        for h in self.hooks:
+            h.before_train(self)
+        with StopFlag() as flag:
+            for images, targets in batches:
+                loss, losses = train_step(self.state, self.train_model, images, targets, self.device, self.use_amp,
+                                          self.cfg.grad_clip_norm)
+                for h in self.hooks:
+                    h.after_step(self, loss, losses)
+                stop_now = stop_requested(flag.stop, self.dist_info, self.device)
+                it = self.state.iteration
+                if it % self.cfg.checkpoint_every == 0 or it == self.stop_at or stop_now:
+                    self.checkpoint()
+                if stop_now:
+                    self.interrupted = True
+                    break
+        for h in self.hooks:
+            h.after_train(self)
+
+
+def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set: str | Path | None = None,
+          resume: bool = False, max_iters: int | None = None, device: str | None = None,
+          stop_after: int | None = None, progress: bool = True) -> dict:
+    """Train (or resume) into ``out_dir``; returns a summary dict.
+
+    ``max_iters`` overrides the iteration budget (the schedule is laid out over it);
+    ``stop_after`` stops at that iteration with a checkpoint, the schedule unchanged
+    (resume later with ``resume=True``). On CPU ``torch.set_num_threads`` gets ``OMP_NUM_THREADS`` when set, else
+    every core (shared among a node's processes under torchrun).
+    """
+    from .build import build_detector
+    from .weights_io import save_weights
+
+    dist_info = init_distributed()
+    out_dir = Path(out_dir)
+    dev = setup_device(device, dist_info)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    ckpt = checkpoint_to_resume(cfg, ckpt_path, resume, dist_info)
 
     seed_everything(cfg.seed + dist_info.rank)
     train_sets = [Path(p) for p in (train_set if isinstance(train_set, (list, tuple)) else [train_set])]
     train_data = build_train_data(cfg, train_sets)
     if len(train_data) == 0:
         raise InputError(str(train_sets[0]), None, "images", "the training set has no images")
-    val_data = EllipseDetectionDataset(val_set, cfg.model.image_size, None, cfg.seed, cfg.cache_images) if val_set else None
+    val_data = (EllipseDetectionDataset(val_set, cfg.model.image_size, None, cfg.seed, cfg.cache_images)
+                if val_set else None)
     plan = BatchPlan(len(train_data), cfg.batch_size, dist_info.world_size, dist_info.rank, cfg.seed)
     ipe = plan.iters_per_epoch
-    if max_iters:
-        total = int(max_iters)
-    else:
-        total = int(cfg.max_iters) if cfg.max_iters > 0 else int(cfg.epochs) * ipe
+    total = total_iterations(cfg, ipe, max_iters)
     val_every = cfg.val_every_iters if cfg.val_every_iters > 0 else max(1, cfg.val_every_epochs) * ipe
 
     model = build_detector(cfg.model)
     if cfg.init_weights and ckpt is None:
         init_from_weights(model, cfg.init_weights, cfg.model, cfg.init_modules)
     model = model.to(dev)
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        if p.requires_grad:
-            (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on norms and biases
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    if cfg.optimizer == "sgd":
-        optimizer = torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum)
-    elif cfg.optimizer == "adamw":
-        optimizer = torch.optim.AdamW(groups, lr=cfg.lr)
-    else:
-        raise InputError("(training config)", None, "optimizer", f"expected \"sgd\" or \"adamw\", got {cfg.optimizer!r}")
-    schedule = WarmupStepLR(total, cfg.warmup_iters, cfg.warmup_factor, cfg.lr_steps, cfg.lr_gamma)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
     use_amp = bool(cfg.amp and dev.type == "cuda")
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    start = 0
+    state = build_train_state(cfg, model, total, use_amp)
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scheduler.lr_lambdas[0] = schedule  # the budget may have been changed by --max-iters
-        scaler.load_state_dict(ckpt["scaler"])
-        set_rng_state(ckpt["rng"][dist_info.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
-        start = int(ckpt["iteration"])
-        for g, f in zip(optimizer.param_groups, [schedule(start)] * len(optimizer.param_groups)):
-            g["lr"] = g["initial_lr"] * f
+        restore_train_state(state, ckpt, dist_info.rank)
+    start = state.iteration
     train_model = model
     if dist_info.world_size > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(
@@ -474,93 +704,26 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
                                "n_train": len(train_data), "n_val": len(val_data) if val_data else 0,
                                "device": str(dev), "world_size": dist_info.world_size, "amp": use_amp,
                                "threads": torch.get_num_threads(), "time": time.time()})
-
-    def checkpoint(it: int) -> None:
-        states = rng_state()
-        if dist_info.world_size > 1:
-            import torch.distributed as dist
-
-            gathered = [None] * dist_info.world_size
-            dist.all_gather_object(gathered, states)
-            states = gathered
-        if dist_info.is_main:
-            save_checkpoint(ckpt_path, iteration=it, total_iters=total, train_config=cfg.to_dict(),
-                            world_size=dist_info.world_size, model=model.state_dict(),
-                            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
-                            scaler=scaler.state_dict(), rng=states)
-
     stop_at = total if stop_after is None else min(total, int(stop_after))
-    last_val: dict | None = None
-    bar = None
-    if progress and dist_info.is_main:
-        from tqdm import tqdm
+    hooks: list[TrainHook] = []
+    if dist_info.is_main:
+        if progress:
+            hooks.append(ProgressHook())
+        hooks.append(LogHook(log_path, cfg.log_every, cfg.batch_size * dist_info.world_size, ipe))
+        if val_data is not None:
+            hooks.append(ValidationHook(log_path, val_data, cfg.model, dev, val_every, cfg.val_max_images))
+    trainer = Trainer(state, train_model, cfg, dev, use_amp, total, stop_at, ckpt_path, dist_info, hooks)
+    trainer.run(_batches(train_data, plan, start, stop_at, cfg.augment, cfg.num_workers))
 
-        bar = tqdm(total=total, initial=start, desc="train", dynamic_ncols=True, file=sys.stderr)
-    it = start
-    t_last, it_last = time.perf_counter(), start
-    skipped = 0
-    interrupted = False
-    with _StopFlag() as flag:
-        for images, targets in _batches(train_data, plan, start, stop_at, cfg.augment, cfg.num_workers):
-            images = [im.to(dev, non_blocking=True) for im in images]
-            targets = [{k: v.to(dev, non_blocking=True) for k, v in t.items()} for t in targets]
-            with torch.autocast(dev.type, dtype=torch.float16, enabled=use_amp):
-                losses = train_model(images, targets)
-                loss = sum(losses.values())
-            if torch.isfinite(loss):
-                scaler.scale(loss).backward()
-                if cfg.grad_clip_norm > 0:
-                    scaler.unscale_(optimizer)
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                skipped += 1
-            optimizer.zero_grad(set_to_none=True)
-            scheduler.step()
-            it += 1
-            loss_vals = {k: float(v.detach()) for k, v in losses.items()}
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix({"loss": f"{float(loss.detach()):.3f}",
-                                 **{k.replace("loss_", ""): f"{v:.3f}" for k, v in loss_vals.items()}}, refresh=False)
-            if dist_info.is_main and (it % cfg.log_every == 0 or it == stop_at):
-                now = time.perf_counter()
-                spi = (now - t_last) / max(1, it - it_last)
-                t_last, it_last = now, it
-                _append_log(log_path, _finite_or_none({
-                    "type": "train", "iter": it, "epoch": (it - 1) // ipe, "lr": optimizer.param_groups[0]["lr"],
-                    "loss": float(loss.detach()), "losses": _finite_or_none(loss_vals), "sec_per_iter": spi,
-                    "images_per_sec": cfg.batch_size * dist_info.world_size / spi if spi > 0 else None,
-                    "skipped_nonfinite": skipped}))
-            if val_data is not None and (it % val_every == 0 or it == total) and dist_info.is_main:
-                last_val = validate(model, val_data, cfg.model, dev, cfg.val_max_images)
-                _append_log(log_path, {"type": "val", "iter": it, "n_images": min(len(val_data), cfg.val_max_images),
-                                       "metrics": last_val})
-                if bar is not None:
-                    bar.write(f"iter {it}: val AP_star {last_val.get('AP_star')}  AP@0.75 {last_val.get('AP@0.75')}")
-            stop_now = flag.stop
-            if dist_info.world_size > 1:
-                import torch.distributed as dist
-
-                t = torch.tensor([1.0 if stop_now else 0.0], device=dev)
-                dist.all_reduce(t)
-                stop_now = bool(t.item() > 0)
-            if it % cfg.checkpoint_every == 0 or it == stop_at or stop_now:
-                checkpoint(it)
-            if stop_now:
-                interrupted = True
-                break
-    if bar is not None:
-        bar.close()
+    it = state.iteration
     finished = it >= total
-    summary = {"iterations": it, "total_iters": total, "finished": finished, "interrupted": interrupted,
-               "skipped_nonfinite": skipped, "out_dir": str(out_dir), "val": last_val}
+    summary = {"iterations": it, "total_iters": total, "finished": finished, "interrupted": trainer.interrupted,
+               "skipped_nonfinite": state.skipped, "out_dir": str(out_dir), "val": trainer.last_val}
     if finished and dist_info.is_main:
-        meta = {"train_set": ", ".join(map(str, train_sets)), "val_set": str(val_set) if val_set else None, "iterations": it,
-                "train_config": cfg.to_dict(), "val_metrics": last_val, "torch": torch.__version__,
-                "created_unix": time.time()}
-        weights, cfg_json = save_weights(out_dir / "model.safetensors", model, cfg.model, meta)
+        meta = {"train_set": ", ".join(map(str, train_sets)), "val_set": str(val_set) if val_set else None,
+                "iterations": it, "train_config": cfg.to_dict(), "val_metrics": trainer.last_val,
+                "torch": torch.__version__, "created_unix": time.time()}
+        weights, _ = save_weights(out_dir / "model.safetensors", model, cfg.model, meta)
         summary["weights"] = str(weights)
         _append_log(log_path, {"type": "done", "iter": it, "weights": str(weights), "time": time.time()})
     if dist_info.world_size > 1:

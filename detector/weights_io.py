@@ -164,7 +164,7 @@ def build_model_from_weights(path: str | Path, device: str | torch.device = "cpu
 
     Builds whichever ``config.architecture`` the weights were trained as (Ellipse R-CNN or a baseline).
     """
-    from .baselines import build_detector
+    from .build import build_detector
 
     weights = load_weights(path)
     try:

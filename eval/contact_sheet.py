@@ -10,7 +10,6 @@ set (``--seed`` > 0 picks a random sample instead).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -68,17 +67,15 @@ def tile_grid(tiles: list[np.ndarray], cols: int, pad: int = 4) -> np.ndarray:
 
 def contact_sheet(set_path: str | Path, n: int = 16, cols: int = 4, scale: int = 3, seed: int = 0) -> np.ndarray:
     """The grid image (RGB uint8) of ``n`` samples of the COCO+ellipse set at ``set_path``."""
+    from detector.coco_format import read_ellipse_coco_set
+    from detector.dataset import records_from_set
+
     set_path = Path(set_path)
-    try:
-        data = json.loads(set_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(str(set_path), None, None, f"cannot read the set: {exc}") from exc
-    images = data.get("images")
-    if not isinstance(images, list) or not images:
+    coco = read_ellipse_coco_set(set_path, need_images=True, require_bbox=True, require_ellipse=False)
+    images = records_from_set(coco, check_images=False)
+    if not images:
         raise InputError(str(set_path), None, "images", "missing or empty")
-    by_image: dict[int, list[dict]] = {}
-    for ann in data.get("annotations", []):
-        by_image.setdefault(ann["image_id"], []).append(ann)
+    by_image = {im_id: [a.raw for a in anns] for im_id, anns in coco.by_image().items()}
     n = min(n, len(images))
     if seed > 0:
         picks = np.sort(np.random.default_rng(seed).choice(len(images), n, replace=False))
@@ -86,12 +83,11 @@ def contact_sheet(set_path: str | Path, n: int = 16, cols: int = 4, scale: int =
         picks = np.round(np.linspace(0, len(images) - 1, n)).astype(int)
     tiles = []
     for k in picks:
-        entry = images[int(k)]
-        path = set_path.parent / entry["file_name"]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        rec = images[int(k)]
+        bgr = cv2.imread(str(rec.path), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise InputError(str(set_path), f"images[{int(k)}]", "file_name", f"cannot read image {path}")
-        tiles.append(draw_annotations(bgr[..., ::-1].copy(), by_image.get(entry["id"], []), scale))
+            raise InputError(str(set_path), f"images[{int(k)}]", "file_name", f"cannot read image {rec.path}")
+        tiles.append(draw_annotations(bgr[..., ::-1].copy(), by_image.get(rec.image_id, []), scale))
     return tile_grid(tiles, cols)
 
 

@@ -38,7 +38,7 @@ from detector.records import prediction_to_coco
 from quadric_slam.ellipse import abs_angle_difference, normalize_ellipses
 from quadric_slam.iou import ellipse_iou_matrix
 
-from .metrics import PRESETS, GroundTruthSet, _read_json, compute_metrics, parse_ground_truth
+from .metrics import PRESETS, GroundTruthSet, compute_metrics, ground_truth_from_set
 
 PARAMETERS = ("cx", "cy", "a", "b", "theta")
 
@@ -70,24 +70,16 @@ def command_line(argv: Sequence[str] | None = None) -> str:
     return " ".join(shlex.quote(str(a)) for a in [exe, *(sys.argv if argv is None else argv)])
 
 
-def subset_set(data: dict, max_images: int | None) -> dict:
-    """The first ``max_images`` images of a parsed COCO set and their annotations (all when None)."""
-    if max_images is None:
-        return data
-    images = data["images"][:max_images]
-    ids = {im["id"] for im in images}
-    return {**data, "images": images, "annotations": [a for a in data["annotations"] if a.get("image_id") in ids]}
-
-
 def load_test_set(set_path: str | os.PathLike, max_images: int | None = None) -> tuple[dict, GroundTruthSet, list]:
     """``(parsed COCO dict, ground truth, image records)`` of a COCO+ellipse set, limited to its first
-    ``max_images`` images (all when None); raises :class:`quadric_slam.errors.InputError` on bad input."""
-    from detector.dataset import read_ellipse_coco
+    ``max_images`` images (all when None); the file is read and validated once
+    (:func:`detector.coco_format.read_ellipse_coco_set`); raises :class:`quadric_slam.errors.InputError`
+    on bad input."""
+    from detector.coco_format import read_ellipse_coco_set
+    from detector.dataset import records_from_set
 
-    raw = subset_set(_read_json(set_path), max_images)
-    gt = parse_ground_truth(raw, str(set_path))
-    keep = set(gt.image_ids)
-    return raw, gt, [r for r in read_ellipse_coco(set_path) if r.image_id in keep]
+    coco = read_ellipse_coco_set(set_path, need_images=True, require_bbox=True).subset(max_images)
+    return coco.data, ground_truth_from_set(coco), records_from_set(coco)
 
 
 def preset_metrics(gt: GroundTruthSet, results: list[dict], preset: str, **kwargs) -> dict:

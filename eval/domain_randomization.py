@@ -41,13 +41,14 @@ so a seed gives the same bytes at any worker count.
 from __future__ import annotations
 
 import dataclasses
-import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from detector.coco_format import read_ellipse_coco_set
 
 from .render import KIND_CAPSULE, KIND_ELLIPSOID, KIND_LEAF, Primitives, shadowed
 from .textures import hsv_color, orchard_background, value_noise
@@ -340,13 +341,11 @@ class RealPatchBank:
             ann = folder / "annotations.json"
             if not ann.is_file():
                 continue
-            coco = json.loads(ann.read_text())
-            boxes: dict[int, list] = {}
-            for a in coco.get("annotations", []):
-                boxes.setdefault(a["image_id"], []).append(a["bbox"])
-            images = [RealImage(folder / "images" / im["file_name"], int(im["width"]), int(im["height"]),
-                                np.array(boxes.get(im["id"], []), float).reshape(-1, 4))
-                      for im in sorted(coco["images"], key=lambda im: im["file_name"])]
+            coco = read_ellipse_coco_set(ann, need_images=True, require_bbox=True, require_ellipse=False)
+            boxes = coco.by_image()
+            images = [RealImage(folder / "images" / im.file_name, im.width, im.height,
+                                np.array([a.bbox for a in boxes[im.id]], float).reshape(-1, 4))
+                      for im in sorted(coco.images, key=lambda im: im.file_name)]
             images = [im for im in images if im.path.is_file()]
             if images:
                 self.sets.append(images)

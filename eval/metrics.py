@@ -19,17 +19,17 @@ prediction has no ``category_id`` the set must have exactly one category.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from detector.coco_format import EllipseCocoSet, ellipse_value, parse_ellipse_coco, read_ellipse_coco_set, read_json_file
 from quadric_slam.detection_metrics import ImageDetections, Similarity, detection_metrics, threshold_range
-from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.errors import InputError
 from quadric_slam.json_fields import json_id
 from quadric_slam.json_fields import number as json_number
+from quadric_slam.scene_io import parse_detections
 
 #: The paper's settings: (IoU range, AP^Theta angle range, MR^Theta angle range, default IoU).
 #: SOE (Table SOE caption): AP*, MR* over 0.75:0.95; AP^Theta 10:2 step 2 deg,
@@ -69,117 +69,54 @@ class Predictions:
     categories: dict  # image id -> (D,) int
 
 
-# --------------------------------------------------------------------------- validation helpers
-
-
-def _ellipse(value, file, entry):
-    if not isinstance(value, (list, tuple)) or len(value) != 5:
-        raise InputError(file, entry, "ellipse", "must be [cx, cy, a, b, theta]")
-    cx, cy, a, b, th = (json_number(v, file, entry, f"ellipse[{k}]") for k, v in enumerate(value))
-    for k, v in ((2, a), (3, b)):
-        if v <= 0:
-            raise InputError(file, entry, f"ellipse[{k}]", f"semi-axis must be > 0, got {v!r}")
-    return [cx, cy, a, b, th]
-
-
-def _read_json(path: str | os.PathLike):
-    path = str(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError:
-        raise InputError(path, None, None, "no such file") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, None, None, f"not valid JSON ({e.msg} at line {e.lineno})") from None
-    except UnicodeDecodeError as e:
-        raise InputError(path, None, None, f"not UTF-8 text (byte {e.start}), so not a JSON file") from None
-    except (ValueError, RecursionError) as e:  # an integer past Python's 4300-digit limit, nesting too deep
-        raise InputError(path, None, None, f"not valid JSON ({str(e).splitlines()[0][:100]})") from None
-    except OSError as e:
-        raise InputError(path, None, None, f"cannot read ({e.strerror})") from None
+# --------------------------------------------------------------------------- ground truth
 
 
 def _stack(rows: list, width: int) -> np.ndarray:
     return np.asarray(rows, float).reshape(-1, width)
 
 
-# --------------------------------------------------------------------------- ground truth
-
-
-def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
-    """Validate a parsed COCO+ellipse set."""
-    if not isinstance(data, dict):
-        raise InputError(source, None, None, "must be a COCO object with images and annotations")
-    images = data.get("images")
-    if not isinstance(images, list):
-        raise InputError(source, None, "images", "missing or not a list")
-    anns = data.get("annotations")
-    if not isinstance(anns, list):
-        raise InputError(source, None, "annotations", "missing or not a list")
-    ids, names, sizes, seen_ids = [], {}, {}, set()
-    for i, im in enumerate(images):
-        entry = f"images[{i}]"
-        if not isinstance(im, dict) or "id" not in im:
-            raise InputError(source, entry, "id", "missing")
-        iid = json_id(im["id"], source, entry, "id")
-        if iid in seen_ids:
-            raise InputError(source, entry, "id", f"duplicate image id {iid!r}")
-        ids.append(iid)
-        seen_ids.add(iid)
-        if "file_name" in im:
-            if not isinstance(im["file_name"], str):
-                raise InputError(source, entry, "file_name", "must be a string")
-            names[iid] = im["file_name"]
-        if "width" in im or "height" in im:
-            w = json_number(im.get("width"), source, entry, "width", positive=True)
-            h = json_number(im.get("height"), source, entry, "height", positive=True)
-            sizes[iid] = (int(w), int(h))
-    cats = data.get("categories", [])
-    cat_ids = []
-    if isinstance(cats, list):
-        for i, c in enumerate(cats):
-            if isinstance(c, dict) and "id" in c:
-                cat_ids.append(json_id(c["id"], source, f"categories[{i}]", "id"))
-    known = set(ids)
-    per_e = {iid: [] for iid in ids}
-    per_c = {iid: [] for iid in ids}
-    per_i = {iid: [] for iid in ids}
-    for i, ann in enumerate(anns):
-        entry = f"annotations[{i}]"
-        if not isinstance(ann, dict):
-            raise InputError(source, entry, None, "must be an object")
-        if "image_id" not in ann:
-            raise InputError(source, entry, "image_id", "missing")
-        iid = json_id(ann["image_id"], source, entry, "image_id")
-        if iid not in known:
-            raise InputError(source, entry, "image_id", f"unknown image id {iid!r}")
-        if "ellipse" not in ann:
-            raise InputError(source, entry, "ellipse", "missing")
-        per_e[iid].append(_ellipse(ann["ellipse"], source, entry))
-        cat = ann.get("category_id", cat_ids[0] if len(cat_ids) == 1 else None)
+def ground_truth_from_set(coco: EllipseCocoSet) -> GroundTruthSet:
+    """The metrics' view of a validated set: per image (increasing id, as pycocotools) its whole
+    ellipses, category indices and ignore flags (``iscrowd``). An annotation without
+    ``category_id`` takes the set's only category; :class:`InputError` when it has several or none."""
+    source = coco.source
+    cat_ids = list(coco.category_ids)
+    names = {im.id: im.file_name for im in coco.images if im.file_name is not None}
+    sizes = {im.id: (im.width, im.height) for im in coco.images if im.width is not None}
+    per = {im.id: ([], [], []) for im in coco.images}
+    default = cat_ids[0] if len(cat_ids) == 1 else None
+    for a in coco.annotations:
+        cat = a.category_id if a.category_id is not None else default
         if cat is None:
-            raise InputError(source, entry, "category_id", "missing (the set has several or no categories)")
-        cat = json_id(cat, source, entry, "category_id")
+            raise InputError(source, f"annotations[{a.index}]", "category_id",
+                             "missing (the set has several or no categories)")
         if cat not in cat_ids:
             cat_ids.append(cat)
-        per_c[iid].append(cat)
-        crowd = ann.get("iscrowd", 0)
-        if crowd not in (0, 1, True, False):
-            raise InputError(source, entry, "iscrowd", f"must be 0 or 1, got {crowd!r}")
-        per_i[iid].append(bool(crowd))
-    ordered = sorted(ids, key=lambda x: (isinstance(x, str), x))  # pycocotools' sorted image ids
+        e, c, i = per[a.image_id]
+        e.append(a.ellipse)
+        c.append(cat)
+        i.append(a.iscrowd)
+    ordered = sorted(per, key=lambda x: (isinstance(x, str), x))  # pycocotools' sorted image ids
     gt = GroundTruthSet(source, ordered, names, sizes, cat_ids)
     index = {c: k for k, c in enumerate(cat_ids)}
     for iid in ordered:
-        gt.ellipses[iid] = normalize_ellipses(_stack(per_e[iid], 5))
-        gt.categories[iid] = np.array([index[c] for c in per_c[iid]], int)
-        gt.ignore[iid] = np.array(per_i[iid], bool)
+        e, c, i = per[iid]
+        gt.ellipses[iid] = _stack(e, 5)
+        gt.categories[iid] = np.array([index[k] for k in c], int)
+        gt.ignore[iid] = np.array(i, bool)
     return gt
+
+
+def parse_ground_truth(data, source: str = "SET.json") -> GroundTruthSet:
+    """Validate a parsed COCO+ellipse set (:func:`detector.coco_format.parse_ellipse_coco`: every
+    annotation needs its ``ellipse``)."""
+    return ground_truth_from_set(parse_ellipse_coco(data, source))
 
 
 def load_ground_truth(path: str | os.PathLike) -> GroundTruthSet:
     """Read and validate a COCO+ellipse set file."""
-    return parse_ground_truth(_read_json(path), str(path))
+    return ground_truth_from_set(read_ellipse_coco_set(path))
 
 
 # --------------------------------------------------------------------------- predictions
@@ -219,37 +156,24 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
             iid = json_id(p["image_id"], source, entry, "image_id")
             if iid not in known:
                 raise InputError(source, entry, "image_id", f"unknown image id {iid!r} (not in {gt.source})")
-            rows.append((iid, _ellipse(p["ellipse"], source, entry), json_number(p["score"], source, entry, "score"),
+            rows.append((iid, ellipse_value(p["ellipse"], source, entry), json_number(p["score"], source, entry, "score"),
                          _category_index(gt, p, source, entry)))
     elif isinstance(data, dict) and isinstance(data.get("views"), list):
         exact, base = _image_by_name(gt)
-        seen = set()
-        for v, view in enumerate(data["views"]):
+        views = data["views"]
+        # the one detections.json validator; the views keep their order and their names are unique
+        for v, (name, dets) in enumerate(parse_detections(data, source).items()):
             ventry = f"views[{v}]"
-            if not isinstance(view, dict) or not isinstance(view.get("image"), str):
-                raise InputError(source, ventry, "image", "missing or not a string")
-            name = view["image"]
-            iid = exact.get(name)
+            iid = exact.get(name, exact.get(views[v]["image"]))
             if iid is None:
                 hits = base.get(os.path.basename(name), [])
                 if len(hits) != 1:
                     why = "names several images" if hits else f"matches no images[].file_name in {gt.source}"
-                    raise InputError(source, ventry, "image", f"{name!r} {why}")
+                    raise InputError(source, ventry, "image", f"{views[v]['image']!r} {why}")
                 iid = hits[0]
-            if iid in seen:
-                raise InputError(source, ventry, "image", f"{name!r} is listed twice")
-            seen.add(iid)
-            dets = view.get("detections", [])
-            if not isinstance(dets, list):
-                raise InputError(source, ventry, "detections", "must be a list")
-            for k, d in enumerate(dets):
-                entry = f"{ventry}.detections[{k}]"
-                if not isinstance(d, dict):
-                    raise InputError(source, entry, None, "must be an object")
-                if "ellipse" not in d:
-                    raise InputError(source, entry, "ellipse", "missing")
-                score = json_number(d["score"], source, entry, "score") if "score" in d else 1.0
-                rows.append((iid, _ellipse(d["ellipse"], source, entry), score, _category_index(gt, d, source, entry)))
+            for k, (d, raw) in enumerate(zip(dets, views[v]["detections"])):
+                score = 1.0 if d.score is None else float(d.score)
+                rows.append((iid, d.ellipse, score, _category_index(gt, raw, source, f"{ventry}.detections[{k}]")))
     else:
         raise InputError(source, None, None,
                          "must be a COCO results list or a detections.json object with 'views'")
@@ -260,7 +184,7 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
         grouped[iid][1].append(s)
         grouped[iid][2].append(c)
     for iid, (es, ss, cs) in grouped.items():
-        preds.ellipses[iid] = normalize_ellipses(_stack(es, 5))
+        preds.ellipses[iid] = _stack(es, 5)
         preds.scores[iid] = np.asarray(ss, float)
         preds.categories[iid] = np.asarray(cs, int)
     return preds
@@ -268,7 +192,7 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
 
 def load_predictions(path: str | os.PathLike, gt: GroundTruthSet) -> Predictions:
     """Read and validate a predictions file against ``gt``."""
-    return parse_predictions(_read_json(path), gt, str(path))
+    return parse_predictions(read_json_file(path), gt, str(path))
 
 
 # --------------------------------------------------------------------------- metrics

@@ -27,12 +27,14 @@ def qualitative_figure(rows: dict[str, dict], runs: Path, set_path: Path, out: P
     keys = [r.key for r in ROWS if r.key in rows and (runs / r.key / "test_predictions.json").is_file()]
     if not keys or not set_path.is_file():
         return False
-    data = json.loads(set_path.read_text())
-    images = data["images"]
+    from detector.coco_format import read_ellipse_coco_set
+
+    coco = read_ellipse_coco_set(set_path, need_images=True)
+    images = [{"id": im.id, "file_name": im.file_name} for im in coco.images]
     picks = [images[int(k)] for k in np.round(np.linspace(0, len(images) - 1, n_images + 2)[1:-1]).astype(int)]
     gt: dict[int, list] = {}
-    for a in data["annotations"]:
-        gt.setdefault(a["image_id"], []).append(a["ellipse"])
+    for a in coco.annotations:
+        gt.setdefault(a.image_id, []).append(a.raw["ellipse"])
     rgb = {}
     for im in picks:
         bgr = cv2.imread(str(set_path.parent / im["file_name"]), cv2.IMREAD_COLOR)

@@ -149,13 +149,33 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
+def _dumps_layered(obj: Any, indent: int, levels: int, depth: int = 0) -> str:
+    """JSON text with the outer ``levels`` of objects and arrays indented, one line for each value below.
+
+    The one-line values go through the C encoder (``json.dumps`` without ``indent`` is pure Python only
+    with it), so large files of records (detections, ellipsoids) are written several times faster.
+    """
+    if depth >= levels or not isinstance(obj, (dict, list)) or not obj:
+        return json.dumps(obj, allow_nan=False)
+    pad, inner = " " * (indent * depth), " " * (indent * (depth + 1))
+    if isinstance(obj, dict):
+        items = [f"{inner}{json.dumps(str(k))}: {_dumps_layered(v, indent, levels, depth + 1)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    return "[\n" + ",\n".join(inner + _dumps_layered(v, indent, levels, depth + 1) for v in obj) + "\n" + pad + "]"
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2, one_line_below: int | None = None) -> None:
     """Write ``obj`` as JSON atomically; numpy arrays/scalars become lists/numbers.
 
-    Raises ``ValueError`` (before touching ``path``) for NaN or infinite numbers,
-    which JSON cannot represent.
+    ``one_line_below``: objects and arrays nested deeper than this many levels are written on one line each
+    (for large files of records; None: every level indented). Raises ``ValueError`` (before touching ``path``)
+    for NaN or infinite numbers, which JSON cannot represent.
     """
-    text = json.dumps(_jsonable(obj), indent=indent, allow_nan=False)
+    data = _jsonable(obj)
+    if indent is not None and one_line_below is not None:
+        text = _dumps_layered(data, indent, one_line_below)
+    else:
+        text = json.dumps(data, indent=indent, allow_nan=False)
     atomic_write_text(path, text + "\n")
 
 
@@ -216,7 +236,10 @@ def _array(value: Any, shape: tuple[int, ...], file: str, entry: str | None, fie
         for item in v:
             check(item, dims[1:])
 
-    check(value, shape)
+    if (len(shape) == 1 and type(value) is list and len(value) == shape[0]
+            and all(type(v) is float and math.isfinite(v) and abs(v) <= MAX_ABS_NUMBER for v in value)):
+        return np.array(value)  # the common case, a flat list of finite floats in range
+    check(value, shape)  # names the first entry that is not a finite number in range
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
         raise InputError(file, entry, field, "must hold finite numbers")
@@ -541,8 +564,14 @@ def load_detections(path: str | os.PathLike) -> dict[str, list[Detection]]:
     visible_box with x0 <= x1 and y0 <= y1, integer object_id, no image listed twice).
     Cross-check the names against the poses with :func:`check_detections_match_poses`.
     """
-    file = str(path)
-    data = _read_json_object(path)
+    return parse_detections(_read_json_object(path), str(path))
+
+
+def parse_detections(data: Any, file: str = "detections.json") -> dict[str, list[Detection]]:
+    """Validate a parsed ``detections.json`` (the one validator of the format, also used by the
+    metrics) into ``{image name: [Detection, ...]}`` in file order; errors name ``file``."""
+    if not isinstance(data, dict):
+        raise InputError(file, None, None, "must be a JSON object")
     views = _require(data, "views", file, None)
     if not isinstance(views, list):
         raise InputError(file, None, "views", "must be an array of views")
@@ -551,7 +580,11 @@ def load_detections(path: str | os.PathLike) -> dict[str, list[Detection]]:
         dets = _require(view, "detections", file, entry)
         if not isinstance(dets, list):
             raise InputError(file, entry, "detections", "must be an array")
-        out[name] = [_parse_detection(d, file, f"{entry}.detections[{j}]") for j, d in enumerate(dets)]
+        parsed = [_parse_detection(d, file, f"{entry}.detections[{j}]") for j, d in enumerate(dets)]
+        if parsed:  # normalise the view's ellipses at once (validated: finite, positive axes)
+            for d, e in zip(parsed, normalize_ellipses(np.stack([d.ellipse for d in parsed]))):
+                d.ellipse = e
+        out[name] = parsed
     return out
 
 
@@ -561,7 +594,6 @@ def _parse_detection(d: Any, file: str, entry: str) -> Detection:
     e = _array(_require(d, "ellipse", file, entry), (5,), file, entry, "ellipse")
     if e[2] <= 0 or e[3] <= 0:
         raise InputError(file, entry, "ellipse", f"axes a and b must be positive, got a={e[2]:g}, b={e[3]:g}")
-    ellipse = normalize_ellipses(e)
     score = None
     if d.get("score") is not None:
         score = _number(d["score"], file, entry, "score")
@@ -582,7 +614,7 @@ def _parse_detection(d: Any, file: str, entry: str) -> Detection:
     object_id = None
     if d.get("object_id") is not None:
         object_id = _integer(d["object_id"], file, entry, "object_id")
-    return Detection(ellipse=ellipse, score=score, visible_box=box, sigma=sigma, object_id=object_id)
+    return Detection(ellipse=e, score=score, visible_box=box, sigma=sigma, object_id=object_id)  # not yet normalised
 
 
 def check_detections_match_poses(
@@ -613,7 +645,7 @@ def save_detections(path: str | os.PathLike, detections: Mapping[str, Sequence[D
                 item["object_id"] = int(d.object_id)
             items.append(item)
         views.append({"image": name, "detections": items})
-    atomic_write_json(path, {"views": views})
+    atomic_write_json(path, {"views": views}, one_line_below=4)  # one line per detection
 
 
 # ----------------------------------------------------------------------------- gt.json / ellipsoids.json

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import shutil
 import sys
 import tempfile
@@ -56,6 +55,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from detector.coco_format import read_ellipse_coco_set
 from eval.association_metrics import association_precision_recall, label_detections
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
@@ -63,6 +63,7 @@ from fusion.pipeline import localize_detections
 from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds
 from quadric_slam.ellipsoid import project_ellipsoids
 from quadric_slam.errors import InputError
+from quadric_slam.json_fields import integer as json_integer
 from quadric_slam.scene_io import (
     Detection, atomic_write_json, atomic_write_text, load_detections, load_ellipsoids, load_poses, save_detections)
 
@@ -82,14 +83,14 @@ def seen_in_views(root: Path) -> dict[str, dict[int, set[str]]]:
     path = root / "annotations.json"
     if not path.is_file():
         return {}
-    data = json.loads(path.read_text(encoding="utf-8"))
-    names = {im["id"]: im["file_name"] for im in data["images"]}
+    coco = read_ellipse_coco_set(path, need_images=True)
+    names = {im.id: im.file_name for im in coco.images}
     out: dict[str, dict[int, set[str]]] = defaultdict(lambda: defaultdict(set))
-    for a in data["annotations"]:
-        if "object_id" not in a:
-            raise InputError(str(path), f"annotations[id={a.get('id')}]", "object_id", "missing (needed to tell objects apart)")
-        setting, _, image = names[a["image_id"]].partition("/")
-        out[setting][int(a["object_id"])].add(image)
+    for a in coco.annotations:
+        if "object_id" not in a.raw:
+            raise InputError(str(path), f"annotations[{a.index}]", "object_id", "missing (needed to tell objects apart)")
+        setting, _, image = names[a.image_id].partition("/")
+        out[setting][json_integer(a.raw["object_id"], str(path), f"annotations[{a.index}]", "object_id")].add(image)
     return out
 
 

@@ -82,10 +82,10 @@ def _base(tiny):
     (lambda d: d["images"].append(dict(d["images"][0])), r"images\[5\]\.id: duplicate"),
     (lambda d: d["annotations"][2].update(bbox=[1, 2, 3]), r"annotations\[2\]\.bbox: expected a list of 4"),
     (lambda d: d["annotations"][2].update(bbox=[1, 2, 0, 3]), r"annotations\[2\]\.bbox: width and height"),
-    (lambda d: d["annotations"][1].update(ellipse=[1, 2, -3, 4, 0]), r"annotations\[1\]\.ellipse: .*positive"),
+    (lambda d: d["annotations"][1].update(ellipse=[1, 2, -3, 4, 0]), r"annotations\[1\]\.ellipse\[2\]: semi-axis must be > 0"),
     (lambda d: d["annotations"][1].update(ellipse=[1, 2, "a", 4, 0]), r"annotations\[1\]\.ellipse\[2\]"),
     (lambda d: d["annotations"][0].pop("ellipse"), r"annotations\[0\]\.ellipse: missing"),
-    (lambda d: d["annotations"][0].update(image_id=999), r"annotations\[0\]\.image_id: no image"),
+    (lambda d: d["annotations"][0].update(image_id=999), r"annotations\[0\]\.image_id: unknown image id 999"),
     (lambda d: d["annotations"][0].update(visibility=1.5), r"annotations\[0\]\.visibility"),
     (lambda d: d["annotations"][0]["segmentation"].update(size=[64, 64]), r"annotations\[0\]\.segmentation\.size"),
 ])

@@ -83,7 +83,7 @@ def test_load_from_files(tmp_path, case):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(InputError, match="bad.json: not valid JSON"):
         load_ground_truth(tmp_path / "bad.json")
-    with pytest.raises(InputError, match="missing.json: no such file"):
+    with pytest.raises(InputError, match="missing.json: no such annotations file"):
         load_ground_truth(tmp_path / "missing.json")
 
 
@@ -119,7 +119,7 @@ def test_detections_json_errors(case):
     assert _pred_error(gt, dets).startswith("pred.json: views[0].image: 'nowhere.png' matches no images[].file_name")
     dets = as_detections_json(gt, preds)
     dets["views"][1]["detections"] = [{"ellipse": [1, 2, 3, 4, float("inf")]}]
-    assert _pred_error(gt, dets).startswith("pred.json: views[1].detections[0].ellipse[4]: must be finite")
+    assert _pred_error(gt, dets).startswith("pred.json: views[1].detections[0].ellipse: must hold finite numbers")
     dets = as_detections_json(gt, preds)
     dets["views"].append(dict(dets["views"][0]))
     assert "is listed twice" in _pred_error(gt, dets)

@@ -151,15 +151,14 @@ def _cut_by_border(ellipse, width: int, height: int) -> bool:
     return cx - hw < -0.5 or cy - hh < -0.5 or cx + hw > width - 0.5 or cy + hh > height - 0.5
 
 
-def pick_figure_images(fold_set: dict, n: int) -> list[dict]:
-    """``n`` images of a fold, those with a face cut by the border first (the paper's extreme cases),
-    then images with several faces; in file order within each group."""
-    anns: dict[int, list] = {}
-    for a in fold_set["annotations"]:
-        anns.setdefault(a["image_id"], []).append(a["ellipse"])
-    images = [im for im in fold_set["images"] if im["id"] in anns]
-    cut = [im for im in images if any(_cut_by_border(e, im["width"], im["height"]) for e in anns[im["id"]])]
-    several = [im for im in images if im not in cut and len(anns[im["id"]]) >= 2]
+def pick_figure_images(fold_set, n: int) -> list:
+    """``n`` images (:class:`detector.coco_format.CocoImage`) of a fold's
+    :class:`~detector.coco_format.EllipseCocoSet`: those with a face cut by the border first (the
+    paper's extreme cases), then images with several faces; in file order within each group."""
+    anns = {k: [a.ellipse for a in v] for k, v in fold_set.by_image().items() if v}
+    images = [im for im in fold_set.images if im.id in anns]
+    cut = [im for im in images if any(_cut_by_border(e, im.width, im.height) for e in anns[im.id])]
+    several = [im for im in images if im not in cut and len(anns[im.id]) >= 2]
     rest = [im for im in images if im not in cut and im not in several]
     k = max(1, n // 2)
     return (cut[:k] + several[:n] + rest[:n])[:n]
@@ -187,16 +186,15 @@ def fddb_figure(runs: Path, profile: str, fold: int, n: int = 4, score_thresh: f
     """Grid: one column per image of ``fold`` (faces cut by the border first), one row per method;
     GT ellipses green, predictions at ``score >= score_thresh`` in the row's colour. None when a
     row has no predictions for the fold."""
+    from detector.coco_format import read_ellipse_coco_set
     from detector.image_io import read_image_rgb
 
     from .contact_sheet import tile_grid
 
     ddir = data_dir(runs, profile)
-    fold_set = json.loads((ddir / f"fold-{fold:02d}.json").read_text(encoding="utf-8"))
+    fold_set = read_ellipse_coco_set(ddir / f"fold-{fold:02d}.json", need_images=True, require_ellipse=True)
     chosen = pick_figure_images(fold_set, n)
-    gts: dict[int, list] = {}
-    for a in fold_set["annotations"]:
-        gts.setdefault(a["image_id"], []).append(a["ellipse"])
+    gts = {k: [a.ellipse for a in v] for k, v in fold_set.by_image().items()}
     tiles = []
     for k in FDDB_ROWS:
         p = row_dir(runs, profile, k) / "folds" / f"fold-{fold:02d}" / "predictions.json"
@@ -209,9 +207,9 @@ def fddb_figure(runs: Path, profile: str, fold: int, n: int = 4, score_thresh: f
         marks = row_by_key(k).marks
         label = row_by_key(k).name + ("" if marks is None else " with R" if marks[0] else " without R")
         for im in chosen:
-            rgb = read_image_rgb(ddir / im["file_name"])
-            tiles.append(_tile(rgb, gts.get(im["id"], []), preds.get(im["id"], []), PRED_COLORS[k],
-                               f"{label}: {len(preds.get(im['id'], []))} found, {len(gts.get(im['id'], []))} GT"))
+            rgb = read_image_rgb(ddir / im.file_name)
+            found, gt = preds.get(im.id, []), gts.get(im.id, [])
+            tiles.append(_tile(rgb, gt, found, PRED_COLORS[k], f"{label}: {len(found)} found, {len(gt)} GT"))
     return tile_grid(tiles, cols=len(chosen))
 
 

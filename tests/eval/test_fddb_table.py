@@ -102,11 +102,15 @@ def test_render_writes_table_and_figure(tmp_path):
 
 
 def test_figure_puts_faces_cut_by_the_border_first():
-    fold = {"images": [{"id": i, "width": 100, "height": 100} for i in (1, 2, 3)],
-            "annotations": [{"image_id": 1, "ellipse": [50, 50, 20, 10, 0]},
-                            {"image_id": 2, "ellipse": [95, 50, 20, 10, 0]},
-                            {"image_id": 3, "ellipse": [30, 30, 10, 5, 0]}, {"image_id": 3, "ellipse": [70, 70, 10, 5, 0]}]}
-    assert [im["id"] for im in pick_figure_images(fold, 3)] == [2, 3, 1]
+    from detector.coco_format import parse_ellipse_coco
+
+    anns = [(1, [50, 50, 20, 10, 0]), (2, [95, 50, 20, 10, 0]), (3, [30, 30, 10, 5, 0]), (3, [70, 70, 10, 5, 0])]
+    fold = parse_ellipse_coco({
+        "images": [{"id": i, "file_name": f"{i}.png", "width": 100, "height": 100} for i in (1, 2, 3)],
+        "annotations": [{"id": j, "image_id": i, "category_id": 1, "bbox": [0, 0, 1, 1], "ellipse": e}
+                        for j, (i, e) in enumerate(anns, start=1)],
+        "categories": [{"id": 1, "name": "object"}]})
+    assert [im.id for im in pick_figure_images(fold, 3)] == [2, 3, 1]
 
 
 @pytest.mark.skipif(not (REAL_FDDB / "FDDB-folds").is_dir(), reason="the real FDDB folds are not here")

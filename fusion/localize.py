@@ -338,7 +338,7 @@ def run(args: argparse.Namespace) -> int:
 
     # 2. compute
     from .pipeline import localize_detections
-    from .report import build_report, read_gt_kinds, report_markdown
+    from .report import build_report, report_markdown
 
     def fuse(cams):
         return localize_detections(cams, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
@@ -356,7 +356,7 @@ def run(args: argparse.Namespace) -> int:
     t_pipeline = time.perf_counter() - t0
     report = None
     if gt_records is not None:
-        kinds = read_gt_kinds(args.gt, len(gt_records))
+        kinds = [r.kind for r in gt_records]
         report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                               [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
 

@@ -21,9 +21,7 @@ sub-pixel, so their rotation error mostly measures noise).
 """
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -33,16 +31,6 @@ from quadric_slam.errors3d import ellipsoid_errors
 
 GATE_FACTOR = 2.0
 ELONGATED_RATIO = 0.85
-
-
-def read_gt_kinds(path: str | Path, n: int) -> list[str | None]:
-    """The optional per-object ``kind`` strings of a gt.json already validated by ``load_ellipsoids``."""
-    try:
-        items = json.loads(Path(path).read_text(encoding="utf-8")).get("ellipsoids", [])
-    except (OSError, ValueError):
-        return [None] * n
-    kinds = [it.get("kind") if isinstance(it, dict) and isinstance(it.get("kind"), str) else None for it in items]
-    return (kinds + [None] * n)[:n]
 
 
 def match_to_ground_truth(estimates: Sequence[Ellipsoid], ground_truth: Sequence[Ellipsoid],

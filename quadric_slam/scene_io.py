@@ -99,6 +99,7 @@ class EllipsoidRecord:
     detections: list[tuple[str, int]] | None = None
     reprojection_rms_px: float | None = None
     covariance: np.ndarray | None = None
+    kind: str | None = None  # gt.json: what the object is (e.g. "apple", "pear"), for the report
 
 
 # ----------------------------------------------------------------------------- atomic writes
@@ -656,8 +657,8 @@ def load_ellipsoids(path: str | os.PathLike) -> list[EllipsoidRecord]:
 
     ``units`` must be ``"m"`` when present (absent means metres). Ids must be unique
     integers; radii positive; rotations proper (re-orthonormalised). The extras
-    (``views``, ``detections``, ``reprojection_rms_px``, ``covariance``) are validated
-    when present: covariance 9x9, finite, symmetric and positive semi-definite.
+    (``views``, ``detections``, ``reprojection_rms_px``, ``covariance``, gt.json's ``kind``) are
+    validated when present: covariance 9x9, finite, symmetric and positive semi-definite.
     """
     file = str(path)
     data = _read_json_object(path)
@@ -696,6 +697,10 @@ def load_ellipsoids(path: str | os.PathLike) -> list[EllipsoidRecord]:
             rec.reprojection_rms_px = rms
         if item.get("covariance") is not None:
             rec.covariance = _covariance(item["covariance"], file, entry)
+        if item.get("kind") is not None:
+            if not isinstance(item["kind"], str):
+                raise InputError(file, entry, "kind", f"must be a string, got {json.dumps(item['kind'])[:40]}")
+            rec.kind = item["kind"]
         records.append(rec)
     return records
 

@@ -60,7 +60,7 @@ from eval.association_metrics import association_precision_recall, label_detecti
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
 from fusion.pipeline import localize_detections
-from fusion.report import ELONGATED_RATIO, _means, build_report, read_gt_kinds
+from fusion.report import ELONGATED_RATIO, _means, build_report
 from quadric_slam.ellipsoid import project_ellipsoids
 from quadric_slam.errors import InputError
 from quadric_slam.json_fields import integer as json_integer
@@ -142,7 +142,7 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     cameras = load_poses(poses, setting)
     gt_path = setting / "gt.json"
     gt_records = load_ellipsoids(gt_path)
-    kinds = read_gt_kinds(gt_path, len(gt_records))
+    kinds = [r.kind for r in gt_records]
     if source == "gt":
         dets = gt_ellipse_detections(cameras, gt_records, seen)
     else:

@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 from eval.association_metrics import association_precision_recall
 from fusion.pipeline import localize_detections
-from fusion.report import build_report, read_gt_kinds
+from fusion.report import build_report
 from quadric_slam.camera import Camera
 from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
@@ -129,7 +129,7 @@ def fruit_scenes(root: Path, n: int):
     for s in settings:
         cams = load_poses(s / "poses.json", s)
         recs = load_ellipsoids(s / "gt.json")
-        yield s.name, cams, [r.ellipsoid for r in recs], read_gt_kinds(s / "gt.json", len(recs)), [r.id for r in recs]
+        yield s.name, cams, [r.ellipsoid for r in recs], [r.kind for r in recs], [r.id for r in recs]
 
 
 def factory_scenes(n: int, n_views: int, n_objects: int = 40):

@@ -444,6 +444,7 @@ ELL_CASES = [
     (lambda d: d["ellipsoids"][1].__setitem__("reprojection_rms_px", -1.0), "ellipsoids[1]", "reprojection_rms_px", ">= 0"),
     (lambda d: d["ellipsoids"][1].__setitem__("covariance", np.eye(6).tolist()), "ellipsoids[1]", "covariance", "shape"),
     (_asym, "ellipsoids[1]", "covariance", "symmetric"),
+    (lambda d: d["ellipsoids"][1].__setitem__("kind", 3), "ellipsoids[1]", "kind", "string"),
     (lambda d: d["ellipsoids"][1].__setitem__("covariance", (-np.eye(9)).tolist()), "ellipsoids[1]", "covariance", "semi-definite"),
 ]
 
@@ -453,6 +454,13 @@ def test_ellipsoids_validation_names_file_entry_field(tmp_path, mutate, entry, f
     data = base_ellipsoids()
     mutate(data)
     raises_input_error(write(tmp_path / "ellipsoids.json", data), entry=entry, field=field, contains=words, loader=load_ellipsoids)
+
+
+def test_gt_kind_is_read_with_the_rest(tmp_path):
+    """gt.json is read once: the optional ``kind`` comes with each record (None where absent)."""
+    data = base_ellipsoids()
+    data["ellipsoids"][0]["kind"] = "apple"
+    assert [r.kind for r in load_gt(write(tmp_path / "gt.json", data))] == ["apple", None]
 
 
 def test_gt_without_units_is_metres(tmp_path):

@@ -761,11 +761,12 @@ def read_train_config(path: str | Path) -> TrainConfig:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--data", help="folder with train/annotations.json and test/annotations.json")
+    ap.add_argument("--data", help="folder with train/annotations.json (and val/annotations.json, the validation "
+                                   "split watched during training; the test split is never used)")
     ap.add_argument("--train-set", action="append",
                     help="training annotations.json (instead of --data); repeat for a native-scale mixture "
                          "(weights: the config's mix_weights)")
-    ap.add_argument("--val-set", help="validation annotations.json (instead of --data's test/)")
+    ap.add_argument("--val-set", help="validation annotations.json (instead of --data's val/)")
     ap.add_argument("--config", required=True, help="training config JSON (TrainConfig fields)")
     ap.add_argument("--out", required=True, help="run folder: log.jsonl, checkpoint.pt, model.safetensors + model.json")
     ap.add_argument("--resume", action="store_true", help="continue exactly from RUN_DIR/checkpoint.pt")
@@ -781,9 +782,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.data:
         data = Path(args.data)
         train_set = [Path(p) for p in args.train_set] if args.train_set else data / "train" / "annotations.json"
-        val_set = Path(args.val_set) if args.val_set else data / "test" / "annotations.json"
+        val_set = Path(args.val_set) if args.val_set else data / "val" / "annotations.json"
         if not val_set.exists() and not args.val_set:
-            val_set = None
+            val_set = None  # no validation split: train without validating (never on DIR/test)
     elif args.train_set:
         train_set, val_set = [Path(p) for p in args.train_set], (Path(args.val_set) if args.val_set else None)
     else:

@@ -1,6 +1,6 @@
 """Fruit-scene renderer: the SOF analogue (2D sets) and the multi-view 3D test sets.
 
-``python -m eval generate-fruit --out DIR [--train-images 3040] [--test-images 505]
+``python -m eval generate-fruit --out DIR [--train-images 3040] [--test-images 505] [--val-images 200]
 [--views-per-scene 4] [--scenes-3d 24] [--views-3d 3] [--views-3d-10 10] [--only-3d]
 [--image-size 128] [--domain-randomize [--real-root DIR]] [--seed 0] [--workers 1]``
 
@@ -8,7 +8,7 @@ A *scene* is a cluster of ellipsoidal fruit among leaves (planar lenses) and
 branches/stems (capsules), seen by pinhole cameras at known poses and rendered
 by exact ray casting (:mod:`eval.render`) at 128 x 128 (``--image-size N``: N x N)
 with Lambertian shading, colour texture and an out-of-focus orchard background
-(:mod:`eval.textures`). ``--train-images 0`` / ``--test-images 0`` / ``--scenes-3d 0``
+(:mod:`eval.textures`). ``--train-images 0`` / ``--test-images 0`` / ``--val-images 0`` / ``--scenes-3d 0``
 skip that part (``--only-3d``: both 2D splits).
 
 - **Image size** ``--image-size N`` (default 128): the same scenes and cameras
@@ -122,7 +122,7 @@ COLORS = {
     "lemon": ((0.15, 0.85, 0.95), (0.19, 0.80, 0.85)),
     "mango": ((0.25, 0.75, 0.60), (0.04, 0.80, 0.85)),
 }
-SPLIT_STREAM = {"train": 1, "test": 2, "3d": 3}
+SPLIT_STREAM = {"train": 1, "test": 2, "3d": 3, "val": 4}  # val: training-time validation, never the test split
 
 
 @dataclass
@@ -557,11 +557,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--train-images", type=int, default=3040, help="views in DIR/train (0: skip the split)")
     p.add_argument("--test-images", type=int, default=505, help="views in DIR/test (0: skip the split)")
+    p.add_argument("--val-images", type=int, default=200,
+                   help="views in DIR/val, the validation split that training watches (0: skip the split)")
     p.add_argument("--views-per-scene", type=int, default=4, help="views rendered per cluster in the 2D sets")
     p.add_argument("--scenes-3d", type=int, default=24, help="3D settings (clusters; 0: skip the 3D sets)")
     p.add_argument("--views-3d", type=int, default=3, help="views per setting in DIR/scenes3d_<N>view (0: skip)")
     p.add_argument("--views-3d-10", type=int, default=10, help="views per setting of the second 3D set (0: skip)")
-    p.add_argument("--only-3d", action="store_true", help="write only the 3D sets (same as --train-images 0 --test-images 0)")
+    p.add_argument("--only-3d", action="store_true",
+                   help="write only the 3D sets (same as --train-images 0 --test-images 0 --val-images 0)")
     p.add_argument("--image-size", type=int, default=IMAGE_SIZE,
                    help="render N x N pixels (focal length x N/128, principal point (N-1)/2: the same scenes and cameras at every size)")
     p.add_argument("--domain-randomize", action="store_true",
@@ -575,7 +578,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="write only one scene folder (3D setting --example-index, N_VIEWS views) into --out")
     p.add_argument("--example-index", type=int, default=0, help="which 3D setting --example-scene writes (default 0)")
     args = p.parse_args(argv)
-    for name in ("train_images", "test_images", "scenes_3d", "views_3d", "views_3d_10", "seed"):
+    for name in ("train_images", "test_images", "val_images", "scenes_3d", "views_3d", "views_3d_10", "seed"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0")
     if args.views_per_scene < 1 or args.workers < 1:
@@ -588,11 +591,13 @@ def main(argv: list[str] | None = None) -> int:
         write_example_scene(out, args.seed, args.example_index, args.example_scene, opts)
         return 0
     if args.only_3d:
-        args.train_images = args.test_images = 0
+        args.train_images = args.test_images = args.val_images = 0
     if args.train_images:
         generate_2d_split(out / "train", "train", args.train_images, args.seed, args.views_per_scene, args.workers, opts)
     if args.test_images:
         generate_2d_split(out / "test", "test", args.test_images, args.seed, args.views_per_scene, args.workers, opts)
+    if args.val_images:
+        generate_2d_split(out / "val", "val", args.val_images, args.seed, args.views_per_scene, args.workers, opts)
     view_counts = {f"scenes3d_{n}view": n for n in (args.views_3d, args.views_3d_10) if n > 0}
     if args.scenes_3d and view_counts:
         generate_3d_sets(out, args.scenes_3d, view_counts, args.seed, args.workers, opts)

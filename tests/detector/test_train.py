@@ -160,3 +160,20 @@ def test_shipped_training_configs_parse(name):
 
     cfg = read_train_config(Path(__file__).resolve().parents[2] / "detector" / "configs" / name)
     assert cfg.batch_size == 8 and cfg.max_iters > 0 and cfg.optimizer in ("sgd", "adamw")
+
+
+def test_data_folder_validates_on_its_val_split_never_on_test(data, tmp_path, monkeypatch):
+    """``--data DIR`` watches DIR/val during training; with no val/ it trains unvalidated, never on DIR/test."""
+    import shutil
+
+    import detector.train as train_module
+
+    data = shutil.copytree(data, tmp_path / "data")  # the module's folder stays as it is
+    seen = []
+    monkeypatch.setattr(train_module, "train", lambda cfg, train_set, out, val_set, **kw: seen.append(val_set) or {})
+    cfg = _config_file(tmp_path, max_iters=1)
+    assert detector_main(["train", "--data", str(data), "--config", cfg, "--out", str(tmp_path / "a")]) == 0
+    assert seen[-1] is None  # data has train/ and test/ only
+    write_tiny_coco(data / "val", 1, seed=8, objects=(1, 1))
+    assert detector_main(["train", "--data", str(data), "--config", cfg, "--out", str(tmp_path / "b")]) == 0
+    assert seen[-1] == data / "val" / "annotations.json"

@@ -193,8 +193,8 @@ def test_generate_fruit_is_deterministic_and_consistent(tmp_path):
     assert p2["views"][1]["camera_to_world"] == poses["views"][2]["camera_to_world"]
 
 
-# reference of the default output, captured before --image-size / --domain-randomize existed
-_REFERENCE_ARGS = ["--train-images", "5", "--test-images", "2", "--views-per-scene", "3", "--scenes-3d", "2",
+# reference of the default output, captured before --image-size / --domain-randomize / --val-images existed
+_REFERENCE_ARGS = ["--train-images", "5", "--test-images", "2", "--val-images", "0", "--views-per-scene", "3", "--scenes-3d", "2",
                    "--views-3d", "2", "--views-3d-10", "3", "--seed", "11"]
 _REFERENCE_PIXELS = "c2f2a735384877eda16c908a61e2063de9c54892e920dee5508e6d671f506e10"
 _REFERENCE_ANNS = {"train": (39, 5885.916057, 25.832958), "test": (11, 1594.62699, 7.038944),

@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from quadric_slam.ellipse import ellipse_bbox
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, record_dir, row_dir
@@ -144,11 +145,9 @@ def table_markdown(t: dict) -> str:
 
 
 def _cut_by_border(ellipse, width: int, height: int) -> bool:
-    """Whether the ellipse ``(cx, cy, a, b, theta)`` reaches outside the image (its box leaves it)."""
-    cx, cy, a, b, t = ellipse
-    hw = np.hypot(a * np.cos(t), b * np.sin(t))
-    hh = np.hypot(a * np.sin(t), b * np.cos(t))
-    return cx - hw < -0.5 or cy - hh < -0.5 or cx + hw > width - 0.5 or cy + hh > height - 0.5
+    """Whether the ellipse ``(cx, cy, a, b, theta)`` reaches outside the image (its box, Eq. 4, leaves it)."""
+    x0, y0, x1, y1 = ellipse_bbox(np.asarray(ellipse, float))
+    return bool(x0 < -0.5 or y0 < -0.5 or x1 > width - 0.5 or y1 > height - 0.5)
 
 
 def pick_figure_images(fold_set, n: int) -> list:

@@ -247,7 +247,8 @@ def recording_markdown(report_text: str) -> str:
 
 
 def write_recording(path: Path, cameras, images, detections, result, gt_records, report, report_text: str) -> None:
-    """The Rerun recording (:mod:`quadric_slam.rerun_log`), saved to a temporary file and renamed.
+    """The Rerun recording (:mod:`quadric_slam.rerun_log`) saved to ``path``, a file of the staged output set
+    (:mod:`fusion.output_set` moves it into place with the rest, or removes it on failure).
 
     2D ellipses take their object's colour (grey: no object), the fruit table ``report_text`` is logged
     as markdown; ``--spawn`` / ``--serve`` open the finished file afterwards (:mod:`fusion.viewer`).
@@ -265,8 +266,7 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
     bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target), report=True)
     rec = rerun_log.new_recording()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    rec.save(str(tmp), default_blueprint=bp)
+    rec.save(str(path), default_blueprint=bp)
     _, gt_labels = _gt_labels(report) if report else ({}, {})
     cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world)) for n, c in cameras.items()}
     ids = rerun_log.detection_object_ids({n: len(ds) for n, ds in detections.items()},
@@ -284,7 +284,6 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
         rec.flush()
     finally:
         rec.disconnect()
-    os.replace(tmp, path)
 
 
 UNITS_WARNING = ("The poses have no metric scale (a COLMAP model): lengths are in the model's units, not metres "

@@ -46,3 +46,14 @@ def synthetic_set(seed: int, n_images: int, size: int = 128, min_axis: float = 6
                           "ellipse": random_ellipse(min_axis, max_axis), "score": float(rng.uniform(0, 0.8))})
     cats = [{"id": c, "name": f"object{c}"} for c in range(1, n_categories + 1)]
     return {"images": images, "annotations": anns, "categories": cats}, preds
+
+
+def write_synthetic_files(folder, seed: int, n_images: int) -> tuple:
+    """:func:`synthetic_set` written as ``folder/set.json`` and ``folder/pred.json``; returns
+    ``(folder, gt, preds)`` (the fixture of the metrics command's tests)."""
+    import json
+
+    gt, preds = synthetic_set(seed=seed, n_images=n_images)
+    (folder / "set.json").write_text(json.dumps(gt))
+    (folder / "pred.json").write_text(json.dumps(preds))
+    return folder, gt, preds

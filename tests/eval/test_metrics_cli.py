@@ -12,17 +12,14 @@ from eval.metrics import PRESETS, compute_metrics
 from eval.metrics_cli import main, parse_range
 from quadric_slam.errors import InputError
 
-from .metrics_data import synthetic_set
+from .metrics_data import write_synthetic_files
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture()
 def files(tmp_path):
-    gt, preds = synthetic_set(seed=9, n_images=6)
-    (tmp_path / "set.json").write_text(json.dumps(gt))
-    (tmp_path / "pred.json").write_text(json.dumps(preds))
-    return tmp_path, gt, preds
+    return write_synthetic_files(tmp_path, seed=9, n_images=6)
 
 
 def test_writes_json_and_markdown(files, capsys):

@@ -14,7 +14,7 @@ import pytest
 from detector.__main__ import main as detector_main
 from eval.metrics_cli import main as metrics_main
 from fusion.localize import main as localize_main
-from tests.eval.metrics_data import synthetic_set
+from tests.eval.metrics_data import write_synthetic_files
 from eval.fusion_scenes import make_scene, write_scene
 
 
@@ -149,10 +149,7 @@ def test_detect_out_checked_before_the_model_loads(scene_dir, tmp_path, capsys, 
 
 @pytest.fixture()
 def metric_files(tmp_path):
-    gt, preds = synthetic_set(seed=3, n_images=3)
-    (tmp_path / "set.json").write_text(json.dumps(gt))
-    (tmp_path / "pred.json").write_text(json.dumps(preds))
-    return tmp_path, gt, preds
+    return write_synthetic_files(tmp_path, seed=3, n_images=3)
 
 
 def test_metrics_hostile_inputs_exit_2(metric_files, capsys):

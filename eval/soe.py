@@ -1,6 +1,6 @@
 """SOE: synthetic occluded ellipses (paper Sec. V-A, Fig. 7).
 
-``python -m eval generate-soe --out DIR [--train 15000] [--test 1500] [--seed 0] [--workers 1]``
+``python -m eval generate-soe --out DIR [--train 15000] [--test 1500] [--val 500] [--seed 0] [--workers 1]``
 
 Each 128 x 128 image holds a cluster of ellipses that occlude each other
 (drawing order gives the occlusion), random triangles drawn on top as further
@@ -56,7 +56,7 @@ from .textures import clutter_background, hsv_color
 
 IMAGE_SIZE = 128
 VISIBILITY_RANGE = (0.3, 0.6)
-SPLIT_STREAM = {"train": 11, "test": 12}
+SPLIT_STREAM = {"train": 11, "test": 12, "val": 13}  # val: training-time validation, never the test split
 
 
 @dataclass
@@ -250,17 +250,18 @@ def generate_soe_split(out_dir: str | Path, split: str, n_images: int, seed: int
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval generate-soe", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="output folder (gets train/ and test/)")
+    p.add_argument("--out", required=True, help="output folder (gets train/, test/ and val/)")
     p.add_argument("--train", type=int, default=15000, help="training images")
     p.add_argument("--test", type=int, default=1500, help="test images")
+    p.add_argument("--val", type=int, default=500, help="validation images, watched during training (0: none)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the whole set (default 0)")
     p.add_argument("--workers", type=int, default=1, help="processes rendering in parallel (default 1)")
     p.add_argument("--layout", choices=tuple(LAYOUTS), default="occluded",
                    help="occluded: the SOE set; separated: Fig. 7's unoccluded ellipses")
     args = p.parse_args(argv)
-    if args.train < 0 or args.test < 0 or args.seed < 0 or args.workers < 1:
-        p.error("--train/--test/--seed must be >= 0 and --workers >= 1")
-    for split, n in (("train", args.train), ("test", args.test)):
+    if min(args.train, args.test, args.val, args.seed) < 0 or args.workers < 1:
+        p.error("--train/--test/--val/--seed must be >= 0 and --workers >= 1")
+    for split, n in (("train", args.train), ("test", args.test), ("val", args.val)):
         if n:
             generate_soe_split(Path(args.out) / split, split, n, args.seed, args.workers, args.layout)
     return 0

@@ -68,24 +68,28 @@ def _tree_bytes(root: Path) -> dict[str, bytes]:
 
 
 def test_generate_soe_is_deterministic(tmp_path):
-    assert soe.main(["--out", str(tmp_path / "a"), "--train", "6", "--test", "3", "--seed", "5", "--workers", "1"]) == 0
-    assert soe.main(["--out", str(tmp_path / "b"), "--train", "6", "--test", "3", "--seed", "5", "--workers", "2"]) == 0
+    args = ["--train", "6", "--test", "3", "--val", "2", "--seed", "5"]
+    assert soe.main(["--out", str(tmp_path / "a"), *args, "--workers", "1"]) == 0
+    assert soe.main(["--out", str(tmp_path / "b"), *args, "--workers", "2"]) == 0
     a, b = _tree_bytes(tmp_path / "a"), _tree_bytes(tmp_path / "b")
     assert a == b
-    assert sorted(a) == sorted(["train/annotations.json", "test/annotations.json"]
-                               + [f"train/images/{i:06d}.png" for i in range(6)] + [f"test/images/{i:06d}.png" for i in range(3)])
+    assert sorted(a) == sorted(["train/annotations.json", "test/annotations.json", "val/annotations.json"]
+                               + [f"train/images/{i:06d}.png" for i in range(6)] + [f"test/images/{i:06d}.png" for i in range(3)]
+                               + [f"val/images/{i:06d}.png" for i in range(2)])
+    # the validation split is its own draw, not a copy of the test split
+    assert a["val/images/000000.png"] != a["test/images/000000.png"]
     train = json.loads(a["train/annotations.json"])
     assert len(train["images"]) == 6 and train["categories"][0]["id"] == 1
     assert all(0.3 <= x["visibility"] <= 0.6 and x["iscrowd"] == 0 for x in train["annotations"])
     # another seed gives other images
-    assert soe.main(["--out", str(tmp_path / "c"), "--train", "1", "--test", "0", "--seed", "6"]) == 0
+    assert soe.main(["--out", str(tmp_path / "c"), "--train", "1", "--test", "0", "--val", "0", "--seed", "6"]) == 0
     assert (tmp_path / "c/train/images/000000.png").read_bytes() != a["train/images/000000.png"]
 
 
 def test_contact_sheet_draws_the_ground_truth(tmp_path):
     from eval import contact_sheet
 
-    assert soe.main(["--out", str(tmp_path), "--train", "0", "--test", "5", "--seed", "1"]) == 0
+    assert soe.main(["--out", str(tmp_path), "--train", "0", "--test", "5", "--val", "0", "--seed", "1"]) == 0
     out = tmp_path / "sheet.png"
     assert contact_sheet.main(["--set", str(tmp_path / "test/annotations.json"), "--out", str(out), "--n", "4", "--cols", "2"]) == 0
     sheet = contact_sheet.contact_sheet(tmp_path / "test/annotations.json", n=4, cols=2, scale=3)

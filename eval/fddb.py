@@ -524,17 +524,23 @@ def cross_validate(fddb_root: str | Path, folds_dir: str | Path, out_dir: str | 
 # ----------------------------------------------------------------------------- command line
 
 
-def _parse_folds(text: str | None) -> list[int]:
+def parse_folds(text: str | None) -> list[int]:
+    """``"1-5"``, ``"1,3,7"`` or None (all ten) -> sorted fold numbers; InputError naming --folds."""
     if not text:
         return list(range(1, N_FOLDS + 1))
+    folds: set[int] = set()
     try:
-        folds = sorted({int(t) for t in text.split(",") if t.strip()})
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            lo, _, hi = part.partition("-")
+            folds.update(range(int(lo), int(hi or lo) + 1))
     except ValueError:
-        raise InputError("command line", "--folds", None,
-                         f"expected comma-separated fold numbers, got {text!r}") from None
-    if not folds or folds[0] < 1 or folds[-1] > N_FOLDS:
+        raise InputError("command line", "--folds", None, f"expected e.g. 1-5 or 1,3,7, got {text!r}") from None
+    if not folds or min(folds) < 1 or max(folds) > N_FOLDS:
         raise InputError("command line", "--folds", None, f"folds are 1..{N_FOLDS}, got {text!r}")
-    return folds
+    return sorted(folds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -546,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (data, runs, per-fold results, fddb_cv.json/.md)")
     p.add_argument("--config", required=True,
                    help="training config JSON (TrainConfig fields; model.architecture picks the detector)")
-    p.add_argument("--folds", help="evaluate only these folds, e.g. 1,2 (default: all ten)")
+    p.add_argument("--folds", help="evaluate only these folds, e.g. 1,2 or 1-5 (default: all ten)")
     p.add_argument("--max-iters", type=int, default=None, help="training iterations per fold (overrides the config)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--convert-only", action="store_true", help="only convert the folds into OUT/data")
@@ -560,7 +566,7 @@ def main(argv: list[str] | None = None) -> int:
         from detector.train import read_train_config
 
         cfg = read_train_config(args.config)
-        folds = _parse_folds(args.folds)
+        folds = parse_folds(args.folds)
         if args.max_iters is not None and args.max_iters < 1:
             raise InputError("command line", "--max-iters", None, "must be >= 1")
         if args.convert_only:

@@ -25,11 +25,10 @@ import numpy as np
 from quadric_slam.ellipse import ellipse_bbox
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
+from .fddb import N_FOLDS, TABLE_KEYS
 from .fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, record_dir, row_dir
 from .table_rows import row_by_key
 
-N_FOLDS = 10
-TABLE_KEYS = ("AP_theta_star", "MR_theta_star")
 CONTEXT_KEYS = ("AP_star", "AP@0.75", "AP50:95")
 METRIC_NAMES = {"AP_theta_star": "AP<sup>Θ</sup><sub>★</sub>", "MR_theta_star": "MR<sup>Θ</sup><sub>★</sub>",
                 "AP_star": "AP<sub>★</sub>", "AP@0.75": "AP<sub>75</sub>", "AP50:95": "AP<sub>50:95</sub>"}

@@ -41,6 +41,7 @@ from pathlib import Path
 
 from quadric_slam.errors import InputError
 
+from .fddb import parse_folds
 from .table_rows import row_by_key
 
 DEFAULT_FDDB = Path("../shared/data/real/fddb")
@@ -86,27 +87,6 @@ def fddb_train_config(profile: str, key: str) -> dict:
     else:
         raise ValueError(f"unknown profile {profile!r} (cpu or paper)")
     return {**common, **sched}
-
-
-def parse_folds(text: str | None) -> list[int]:
-    """``"1-5"``, ``"1,3,7"`` or None (all ten) -> sorted fold numbers; InputError naming --folds."""
-    from .fddb import N_FOLDS
-
-    if not text:
-        return list(range(1, N_FOLDS + 1))
-    folds: set[int] = set()
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            lo, _, hi = part.partition("-")
-            folds.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise InputError("command line", "--folds", None, f"expected e.g. 1-5 or 1,3,7, got {text!r}") from None
-    if not folds or min(folds) < 1 or max(folds) > N_FOLDS:
-        raise InputError("command line", "--folds", None, f"folds are 1..{N_FOLDS}, got {text!r}")
-    return sorted(folds)
 
 
 def row_dir(runs: Path, profile: str, key: str) -> Path:

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from detector.config import TrainConfig
-from eval.fddb import convert_folds, read_fold
+from eval.fddb import convert_folds, parse_folds, read_fold
 from eval.fddb_render import PAPER_R_GAIN, build_table, pick_figure_images, render_table, table_markdown
-from eval.fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, fddb_train_config, main, parse_folds, record_dir, row_dir
+from eval.fddb_table import FDDB_ROWS, PAPER_FDDB, data_dir, fddb_train_config, main, record_dir, row_dir
 from quadric_slam.errors import InputError
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "fddb"

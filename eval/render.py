@@ -37,6 +37,7 @@ import numpy as np
 
 from quadric_slam.camera import Camera
 from quadric_slam.ellipsoid import dual_quadric_from_parts
+from quadric_slam.projection import dual_conic, dual_conic_of_spheres
 
 BACKGROUND = -1  # id buffer value where a ray hits nothing
 OCCLUDER = -2  # id buffer value where a ray hits a leaf or a capsule
@@ -165,10 +166,11 @@ def intersect_capsules(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray, prim
     return t, s
 
 
-def _dual_conic_boxes(camera: Camera, q_star: np.ndarray) -> np.ndarray:
-    """Image bounding boxes ``(N, 4)`` ``[u0, v0, u1, v1]`` of dual quadrics ``(N, 4, 4)``: tangent lines of ``C* = P Q* P^T``."""
-    p = camera.P
-    c = p @ q_star @ p.T
+def _dual_conic_boxes(c: np.ndarray) -> np.ndarray:
+    """Image bounding boxes ``(N, 4)`` ``[u0, v0, u1, v1]`` of dual conics ``C*`` ``(N, 3, 3)``: their tangent lines.
+
+    ``C*`` comes from :mod:`quadric_slam.projection` (the one ``C* = P Q* P^T``).
+    """
     with np.errstate(invalid="ignore", divide="ignore"):
         du = np.sqrt(c[:, 0, 2] ** 2 - c[:, 0, 0] * c[:, 2, 2])
         dv = np.sqrt(c[:, 1, 2] ** 2 - c[:, 1, 1] * c[:, 2, 2])
@@ -179,13 +181,8 @@ def _dual_conic_boxes(camera: Camera, q_star: np.ndarray) -> np.ndarray:
 
 def _sphere_boxes(camera: Camera, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Image boxes of spheres; the whole image (and beyond) where a sphere is not entirely in front."""
-    n = len(centers)
-    q = np.zeros((n, 4, 4))
-    q[:, :3, :3] = radii[:, None, None] ** 2 * np.eye(3) - centers[:, :, None] * centers[:, None, :]
-    q[:, :3, 3] = q[:, 3, :3] = -centers
-    q[:, 3, 3] = -1.0
-    boxes = _dual_conic_boxes(camera, q)
-    depth = camera.to_camera(centers)[:, 2]
+    c, depth = dual_conic_of_spheres(camera.P, centers, radii)
+    boxes = _dual_conic_boxes(c)
     bad = (depth <= radii * 1.001) | ~np.all(np.isfinite(boxes), axis=1)
     boxes[bad] = [-np.inf, -np.inf, np.inf, np.inf]
     return boxes
@@ -202,7 +199,7 @@ def primitive_boxes(camera: Camera, prims: Primitives) -> tuple[np.ndarray, np.n
         ok = np.isfinite(eb[:, 0])
         if ok.any():
             q = dual_quadric_from_parts(prims.centers[ok], prims.radii[ok], prims.rotations[ok])
-            eb[ok] = _dual_conic_boxes(camera, q)
+            eb[ok] = _dual_conic_boxes(dual_conic(camera.P, q)[0])
     else:
         eb = np.zeros((0, 4))
     lb = _sphere_boxes(camera, prims.leaf_centers, prims.leaf_half_length) if len(prims.leaf_centers) else np.zeros((0, 4))

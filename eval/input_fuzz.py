@@ -206,30 +206,11 @@ def detect_case(images: Path, weights: Path, work: Path, target: str, rng: rando
 
 
 def _example_scene(folder: Path) -> Path:
-    """A small rendered scene with exact detections (3 views, 5 objects) for the localize cases."""
-    import numpy as np
-    import cv2
+    """A small scene with exact detections (3 views around 5 objects, 160 x 120 grey images) for the
+    localize and detect cases: :func:`eval.fusion_scenes.make_scene` written by :func:`eval.fusion_scenes.write_scene`."""
+    from eval.fusion_scenes import make_scene, write_scene
 
-    from quadric_slam.camera import Camera, look_at
-    from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
-    from quadric_slam.scene_io import Detection, EllipsoidRecord, save_detections, save_ellipsoids, save_poses
-
-    rng = np.random.default_rng(0)
-    objs = [Ellipsoid(rng.uniform(-0.08, 0.08, 3), rng.uniform(0.02, 0.035, 3), np.eye(3)) for _ in range(5)]
-    k = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
-    cams = {}
-    for i, az in enumerate((0.0, 0.5, 1.0)):
-        eye = np.array([0.6 * np.cos(az), 0.6 * np.sin(az), 0.15])
-        cams[f"view_{i:03d}.png"] = Camera(k, 160, 120, look_at(eye, np.zeros(3)))
-    folder.mkdir(parents=True, exist_ok=True)
-    dets = {}
-    for name, cam in cams.items():
-        cv2.imwrite(str(folder / name), np.full((120, 160, 3), 200, np.uint8))
-        dets[name] = [Detection(ellipse=e, score=0.9) for e in project_ellipsoids(objs, cam)]
-    save_poses(folder / "poses.json", cams)
-    save_detections(folder / "detections.json", dets)
-    save_ellipsoids(folder / "gt.json", [EllipsoidRecord(id=i, ellipsoid=o) for i, o in enumerate(objs)])
-    return folder
+    return write_scene(make_scene(0, n_objects=5, n_views=3, width=160, height=120), folder, images="blank")
 
 
 def _metrics_texts() -> tuple[str, str]:

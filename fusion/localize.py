@@ -167,10 +167,9 @@ def check_object_ids(detections: dict[str, list[Detection]], file: str) -> None:
 def check_out_dir(out: Path, rrd: Path) -> None:
     """``--out`` a writable folder (or one that can be made) and ``--rrd`` a writable file, directly in
     ``--out`` when inside it: checked before any work."""
-    check_output_dir(out, "--out")
-    check_output_dir(Path(os.path.abspath(out)).parent, "--out")  # the staging folder sits beside --out
-    check_output_file(str(rrd), "--rrd")
+    check_output_dir(out, "--out", beside=True)  # the staging folder sits beside --out
     rel = _inside(rrd, out)
+    check_output_file(str(rrd), "--rrd", folder_checked=rel is not None)  # directly in --out: staged with it
     if rel is None and Path(os.path.abspath(rrd)).is_relative_to(os.path.abspath(out)):
         raise InputError(str(rrd), None, None, "--rrd inside --out must be directly in it (or outside it)")
 

@@ -56,32 +56,44 @@ def report_internal_error(prog: str, exc: BaseException) -> int:
     return 1
 
 
-def check_output_file(path: str, flag: str) -> None:
+def check_output_file(path: str, flag: str, *, folder_checked: bool = False) -> None:
     """InputError unless ``path`` can be written as a file: not a folder, its folder exists (or can be
-    made below an existing writable folder) and is writable. Run before any work starts."""
+    made below an existing writable folder) and is writable. Run before any work starts.
+
+    ``folder_checked``: the folder was checked already (a file that goes with an output folder checked by
+    :func:`check_output_dir`): only the not-a-folder test, no second write probe."""
     from pathlib import Path
 
     p = Path(path)
     if p.is_dir():
         raise InputError(str(p), None, None, f"{flag} names a folder, not a file")
-    check_output_dir(p.parent, flag)  # outputs are replaced by rename, so the folder must be writable
+    if not folder_checked:
+        check_output_dir(p.parent, flag)  # outputs are replaced by rename, so the folder must be writable
 
 
-def check_output_dir(path, flag: str) -> None:
+def check_output_dir(path, flag: str, *, beside: bool = False) -> None:
     """InputError unless folder ``path`` exists and is writable, or can be created: its nearest existing
-    ancestor is a writable folder (not a file)."""
+    ancestor is a writable folder (not a file).
+
+    ``beside``: the folder's outputs are staged next to it and moved into place (``localize``'s output set),
+    so its parent must be writable too. Each distinct folder is probed once (for an ``--out`` not yet made,
+    the folder and its parent come down to the same existing ancestor)."""
     import os
     from pathlib import Path
 
     p = Path(os.path.abspath(path))
     if p.exists() and not p.is_dir():
         raise InputError(str(path), None, None, f"{flag}: exists and is not a folder")
-    q = p
-    while not q.exists():
-        q = q.parent
-    if not q.is_dir():
-        raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is a file, so the folder cannot be made")
-    _probe_writable(q, path, flag)
+    probed: list[Path] = []
+    for folder in (p, p.parent) if beside else (p,):
+        q = folder
+        while not q.exists():
+            q = q.parent
+        if not q.is_dir():
+            raise InputError(str(path), None, None, f"{flag}: {str(q)!r} is a file, so the folder cannot be made")
+        if q not in probed:
+            _probe_writable(q, path, flag)
+            probed.append(q)
 
 
 def _probe_writable(folder, path, flag: str) -> None:

@@ -58,7 +58,7 @@ from tqdm import tqdm
 from quadric_slam.camera import Camera, triangulate_rays
 from quadric_slam.ellipse import dual_conic_to_ellipse
 from quadric_slam.ellipsoid import Ellipsoid
-from quadric_slam.projection import dual_conic_of_spheres, image_parts
+from quadric_slam.projection import dual_conic_of_spheres, image_parts, sphere_image_entries
 
 from .verification import TrackVerifier, VerificationConfig
 
@@ -188,13 +188,12 @@ def _focal(camera: Camera) -> float:
 def sphere_images(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Image centres and mean radii ``(cx, cy, sqrt(a b))`` (H, 3), pixels, of spheres (centres (H, 3), radii (H,),
     metres) by ``P`` (3, 4); the projection and validity rule of :mod:`quadric_slam.projection`
-    (``sqrt(a b) = det(M)^(1/4)``). Invalid rows (second item False) hold NaN."""
-    img = image_parts(*dual_conic_of_spheres(p, centers, radii))
-    m = img.shape
-    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-    out = np.concatenate([img.centre, np.sqrt(np.sqrt(det))[:, None]], axis=1)
-    out[~img.valid] = np.nan
-    return out, img.valid
+    (``sqrt(a b) = det(M)^(1/4)``; :func:`~quadric_slam.projection.sphere_image_entries`). Invalid rows (second
+    item False) hold NaN."""
+    valid, x0, x1, m00, m01, m11 = sphere_image_entries(p, centers, radii)
+    out = np.stack([x0, x1, np.sqrt(np.sqrt(m00 * m11 - m01 * m01))], axis=1)
+    out[~valid] = np.nan
+    return out, valid
 
 
 def project_spheres(camera: Camera, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -405,10 +404,17 @@ class _Hypotheses:
 
 
 def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
-    """Project every hypothesis into every view and keep the K nearest active detections with their costs."""
+    """Project every hypothesis into every view and keep the K nearest active detections with their costs.
+
+    A detection farther than ``max_match_cost * s_pred + pixel_tolerance`` from the predicted centre costs more
+    than the gate, so each hypothesis needs the tree searched only that far: the hypotheses are queried in groups
+    of similar ``s_pred`` (one octave each), each with its group's largest radius (the same candidates as one
+    query with the largest radius of all, at a fraction of the cost: a few hypotheses near a camera have huge
+    images). Only rows with two or more candidates under the gate are sorted by cost.
+    """
     h, v, k = len(centres), len(views), config.candidates_per_view
-    det = np.full((v, h, k), -1, dtype=np.int64)  # filled view by view (contiguous), returned as (H, V, K)
-    cost = np.full((v, h, k), np.inf)
+    det = np.full((h, v, k), -1, dtype=np.int32)
+    cost = np.full((h, v, k), np.inf)
     for view in range(v):
         tree = views.trees[view]
         if tree is None or h == 0:
@@ -423,22 +429,52 @@ def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[
         n = tree.n
         kk = min(k + 4, n)  # a few extra: inactive detections are filtered out below
         s_pred = pred[rows, 2]
-        bound = float(np.max(s_pred) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
-        dist, idx = tree.query(pred[rows, :2], k=kk, distance_upper_bound=bound)
-        dist, idx = dist.reshape(len(rows), kk), idx.reshape(len(rows), kk)
+        dist, idx = _bounded_query(tree, pred[rows, :2], s_pred, kk, config)
         found = idx < n
-        idx_safe = np.where(found, idx, 0)
-        found &= active[view][idx_safe]
-        s_obs = views.sizes[view][idx_safe]
-        c = match_cost(dist, s_obs, s_pred[:, None], config)
-        c = np.where(found & (c < config.max_match_cost), c, np.inf)
+        f_row, f_col = np.nonzero(found)
+        f_det = idx[f_row, f_col]
+        ok = active[view][f_det]
+        f_row, f_col, f_det = f_row[ok], f_col[ok], f_det[ok]
+        f_cost = match_cost(dist[f_row, f_col], views.sizes[view][f_det], s_pred[f_row], config)
+        gate = f_cost < config.max_match_cost
+        f_row, f_col, f_det, f_cost = f_row[gate], f_col[gate], f_det[gate], f_cost[gate]
+        if len(f_row) == 0:
+            continue
+        n_ok = np.bincount(f_row, minlength=len(rows))
+        one = n_ok[f_row] == 1  # a single candidate under the gate: it comes first, no sort needed
+        det[rows[f_row[one]], view, 0] = f_det[one]
+        cost[rows[f_row[one]], view, 0] = f_cost[one]
+        many = np.flatnonzero(n_ok >= 2)
+        if len(many) == 0:
+            continue
+        c = np.full((len(rows), kk), np.inf)
+        c[f_row, f_col] = f_cost
+        c = c[many]
         order = np.argsort(c, axis=1)[:, :k]
         c_sorted = np.take_along_axis(c, order, axis=1)
-        i_sorted = np.where(np.isfinite(c_sorted), np.take_along_axis(idx_safe, order, axis=1), -1)
+        i_sorted = np.where(np.isfinite(c_sorted), np.take_along_axis(idx[many], order, axis=1), -1)
         kw = c_sorted.shape[1]
-        det[view, rows, :kw] = i_sorted
-        cost[view, rows, :kw] = c_sorted
-    return _Hypotheses(np.ascontiguousarray(det.transpose(1, 0, 2)), np.ascontiguousarray(cost.transpose(1, 0, 2)))
+        det[rows[many], view, :kw] = i_sorted
+        cost[rows[many], view, :kw] = c_sorted
+    return _Hypotheses(det, cost)
+
+
+def _bounded_query(tree: cKDTree, points: np.ndarray, s_pred: np.ndarray, kk: int,
+                   config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(points, kk)`` (distances (M, kk), indices (M, kk); ``tree.n`` where none) searched per point only
+    as far as a detection could pass the match gate (``max_match_cost * s_pred + pixel_tolerance``, with margin):
+    the points are grouped by octave of ``s_pred`` and each group takes its largest bound."""
+    m = len(points)
+    dist = np.empty((m, kk))
+    idx = np.empty((m, kk), np.int64)
+    octave = np.floor(np.log2(s_pred)).astype(np.int64)
+    order = np.argsort(octave, kind="stable")
+    cuts = np.flatnonzero(np.diff(octave[order])) + 1
+    for group in np.split(order, cuts):
+        bound = float(np.max(s_pred[group]) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
+        d, i = tree.query(points[group], k=kk, distance_upper_bound=bound)
+        dist[group], idx[group] = d.reshape(len(group), kk), i.reshape(len(group), kk)
+    return dist, idx
 
 
 def _flat_used(used: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -472,59 +508,85 @@ def _priorities(ccost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return n, np.where(finite, ccost, 0.0).sum(axis=-1) / n
 
 
-class _HypothesesOfDetection:
-    """Inverted index: which hypotheses (positions into ``gdet``'s first axis) list a flat detection id as a candidate."""
+class _CandidatesOfDetection:
+    """Inverted index: where (flat positions into ``gdet``, shape (H, V, K)) each flat detection id is a candidate."""
 
     def __init__(self, gdet: np.ndarray):
         ids = gdet.reshape(-1)
-        rows = np.repeat(np.arange(len(gdet)), ids.size // max(len(gdet), 1))
-        ok = ids >= 0
-        order = np.argsort(ids[ok], kind="stable")
-        self.ids = ids[ok][order]
-        self.rows = rows[ok][order]
+        pos = np.flatnonzero(ids >= 0)
+        key = ids[pos]
+        # any order within one id will do; 16-bit keys take numpy's radix sort (several times faster)
+        order = np.argsort(key.astype(np.int16), kind="stable") if len(key) and key.max() < 2**15 else np.argsort(key)
+        self.pos = pos[order]
+        self.ids = ids[self.pos]
 
     def of(self, detection_ids: list[int]) -> np.ndarray:
-        """The hypotheses listing any of ``detection_ids`` (sorted, unique)."""
-        lo = np.searchsorted(self.ids, detection_ids, side="left")
-        hi = np.searchsorted(self.ids, detection_ids, side="right")
-        return np.unique(np.concatenate([self.rows[a:b] for a, b in zip(lo.tolist(), hi.tolist())]))
+        """The positions listing any of ``detection_ids``."""
+        wanted = np.asarray(detection_ids, self.ids.dtype)  # the index's own dtype: no cast of the whole index
+        lo = np.searchsorted(self.ids, wanted, side="left")
+        hi = np.searchsorted(self.ids, wanted, side="right")
+        return np.concatenate([self.pos[a:b] for a, b in zip(lo.tolist(), hi.tolist())])
 
 
-def _distinct_candidates(hyp: _Hypotheses, gdet: np.ndarray, used_flat: np.ndarray, min_views: int) -> np.ndarray:
+def _distinct_candidates(hyp: _Hypotheses, gdet: np.ndarray, used_flat: np.ndarray,
+                         min_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The hypotheses worth selecting from, in increasing index: support >= ``min_views``, and of those with the
-    same initial assignment (the same object seen from several seed pairs) only the cheapest."""
+    same initial assignment (the same object seen from several seed pairs) only the cheapest. Returns them and
+    their current ``(slot, cost)`` (:func:`_available`)."""
     slot, ccost = _available(gdet, hyp.cost, used_flat)
     support, mean_cost = _priorities(ccost)
     keep = np.flatnonzero(support >= min_views)
     if len(keep) == 0:
-        return keep
+        return keep, slot[keep], ccost[keep]
     best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
     order = np.lexsort((mean_cost[keep], -support[keep]))
-    _, first = np.unique(best[order], axis=0, return_index=True)
-    return np.sort(keep[order][first])
+    live = np.sort(keep[order][_first_of_equal_rows(best[order])])
+    return live, slot[live], ccost[live]
+
+
+_ROW_HASH_WEIGHTS = np.random.default_rng(0).integers(0, 2**63, 64, dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+
+
+def _first_of_equal_rows(rows: np.ndarray) -> np.ndarray:
+    """Positions of the first occurrence of each distinct row of ``rows`` (N, V) ints >= -1, in no particular order:
+    ``np.unique(rows, axis=0, return_index=True)[1]``'s set, found by a hash of each row (a wrapping ``uint64``
+    weighted sum, random odd weights) and a stable sort, which is checked: rows with the same hash must be equal, else ``np.unique``."""
+    weights = _ROW_HASH_WEIGHTS[: rows.shape[1]] if rows.shape[1] <= len(_ROW_HASH_WEIGHTS) else np.random.default_rng(
+        0).integers(0, 2**63, rows.shape[1], dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+    key = ((rows + 1).astype(np.uint64) * weights).sum(axis=1, dtype=np.uint64)
+    srt = np.argsort(key, kind="stable")
+    ks = key[srt]
+    new = np.concatenate([[True], ks[1:] != ks[:-1]])
+    same = ~new[1:]
+    if np.any(rows[srt[1:][same]] != rows[srt[:-1][same]]):  # a hash collision: the exact (slower) way
+        return np.unique(rows, axis=0, return_index=True)[1]
+    return srt[new]
 
 
 def _greedy_accept(hyp: _Hypotheses, used: list[np.ndarray], min_views: int) -> list[dict[int, int]]:
     """Greedy selection by (support, mean cost); marks the detections it takes in ``used``.
 
     The best hypothesis (most views with an unused candidate, then the lowest mean cost of its cheapest unused
-    candidates, then the lowest index) is accepted and its detections are marked used; every hypothesis that
-    lists one of them among its candidates is then re-evaluated at once (an inverted index from detections to
-    hypotheses), so the priorities are always current. Priorities only worsen as detections get used, so
+    candidates, then the lowest index) is accepted and its detections are marked used; every hypothesis whose
+    current candidate in a view was one of them then moves on to its next unused candidate there and has its
+    priority recomputed (an inverted index from detections to the (hypothesis, view, slot) places listing them),
+    so the priorities are always current. Priorities only worsen as detections get used, so
     the candidates of the current best support are kept as a set and only re-found when it empties.
     """
     h, v = hyp.det.shape[:2]
     if h == 0:
         return []
     used_flat, offsets = _flat_used(used)
-    gdet = np.where(hyp.det >= 0, hyp.det + offsets[:v][None, :, None], -1)
-    live = _distinct_candidates(hyp, gdet, used_flat, min_views)
+    gdet = np.where(hyp.det >= 0, hyp.det + offsets[:v].astype(np.int32)[None, :, None], np.int32(-1))
+    live, slot, ccost = _distinct_candidates(hyp, gdet, used_flat, min_views)
     if len(live) == 0:
         return []
     det, g, cost = hyp.det[live], gdet[live], hyp.cost[live]
-    slot, ccost = _available(g, cost, used_flat)
     support, mean_cost = _priorities(ccost)
-    index = _HypothesesOfDetection(g)
+    index = _CandidatesOfDetection(g)
+    k_cand = g.shape[2]
+    slot_flat, ccost_flat = slot.reshape(-1), ccost.reshape(-1)
+    g_pairs, cost_pairs = g.reshape(-1, k_cand), cost.reshape(-1, k_cand)
     accepted = np.zeros(len(live), bool)
     tracks = []
     top, tied = 0, np.zeros(0, np.int64)
@@ -544,10 +606,16 @@ def _greedy_accept(hyp: _Hypotheses, used: list[np.ndarray], min_views: int) -> 
         tracks.append(track)
         accepted[k] = True
         support[k] = -1  # each hypothesis gives at most one track
-        hit = index.of(taken)
-        hit = hit[~accepted[hit]]
-        slot[hit], c_hit = _available(g[hit], cost[hit], used_flat)
-        support[hit], mean_cost[hit] = _priorities(c_hit)
+        # only a (hypothesis, view) whose current candidate was just taken changes: it moves on to its next
+        # unused one (the earlier ones were used already); the others keep their candidate and priority
+        pair, col = np.divmod(index.of(taken), k_cand)
+        pair = pair[slot_flat[pair] == col]
+        pair = pair[~accepted[pair // v]]
+        if len(pair) == 0:
+            continue
+        slot_flat[pair], ccost_flat[pair] = _available(g_pairs[pair], cost_pairs[pair], used_flat)
+        hit = np.unique(pair // v)
+        support[hit], mean_cost[hit] = _priorities(ccost[hit])
     for view in range(len(used)):
         used[view][:] = used_flat[offsets[view]:offsets[view + 1]]
     return tracks

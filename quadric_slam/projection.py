@@ -78,6 +78,18 @@ def dual_conic_of_spheres(p: np.ndarray, centers: np.ndarray, radii: np.ndarray)
     return (r * r)[:, None, None] * m0 - x[:, :, None] * x[:, None, :], x[:, 2]
 
 
+def _read_back(c00, c01, c02, c11, c12, g, depth):
+    """The validity rule and read-back on the six upper entries of ``C*`` (arrays of one shape): ``valid``, the
+    centre ``(x0, x1)`` and the shape entries ``(m00, m01, m11)`` (placeholders where not valid)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        valid = (depth > 0.0) & (g < 0.0) & np.isfinite(c00 + c01 + c02 + c11 + c12 + g)
+        gs = np.where(valid, g, -1.0)
+        x0, x1 = np.where(valid, c02 / gs, 0.0), np.where(valid, c12 / gs, 0.0)
+        m00, m01, m11 = x0 * x0 - c00 / gs, x0 * x1 - c01 / gs, x1 * x1 - c11 / gs
+        valid &= (m00 * m11 - m01 * m01 > 0.0) & (m00 > 0.0)
+    return valid, x0, x1, np.where(valid, m00, 1.0), np.where(valid, m01, 0.0), np.where(valid, m11, 1.0)
+
+
 def image_parts(c: np.ndarray, depth: np.ndarray) -> ConicImage:
     """Apply the validity rule to dual conics ``C*`` (..., 3, 3) with centre depths (...) and read the ellipses back.
 
@@ -86,16 +98,25 @@ def image_parts(c: np.ndarray, depth: np.ndarray) -> ConicImage:
     """
     c = np.asarray(c, float)
     depth = np.asarray(depth, float)
-    c00, c01, c02, c11, c12, g = c[..., 0, 0], c[..., 0, 1], c[..., 0, 2], c[..., 1, 1], c[..., 1, 2], c[..., 2, 2]
-    with np.errstate(invalid="ignore", over="ignore"):
-        valid = (depth > 0.0) & (g < 0.0) & np.isfinite(c00 + c01 + c02 + c11 + c12 + g)
-        gs = np.where(valid, g, -1.0)
-        x0, x1 = np.where(valid, c02 / gs, 0.0), np.where(valid, c12 / gs, 0.0)
-        m00, m01, m11 = x0 * x0 - c00 / gs, x0 * x1 - c01 / gs, x1 * x1 - c11 / gs
-        valid &= (m00 * m11 - m01 * m01 > 0.0) & (m00 > 0.0)
-    m00, m01, m11 = np.where(valid, m00, 1.0), np.where(valid, m01, 0.0), np.where(valid, m11, 1.0)
+    valid, x0, x1, m00, m01, m11 = _read_back(c[..., 0, 0], c[..., 0, 1], c[..., 0, 2], c[..., 1, 1], c[..., 1, 2],
+                                               c[..., 2, 2], depth)
     shape = np.stack([np.stack([m00, m01], axis=-1), np.stack([m01, m11], axis=-1)], axis=-2)
     return ConicImage(c, depth, valid, np.stack([x0, x1], axis=-1), shape)
+
+
+def sphere_image_entries(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`image_parts` of :func:`dual_conic_of_spheres` without forming the (H, 3, 3) conics: the same
+    arithmetic on the six entries only. Returns ``valid`` (H,), the centre ``x0, x1`` (H,) and the shape
+    entries ``m00, m01, m11`` (H,) (placeholders where not valid), bit for bit those of the two functions."""
+    p = np.asarray(p, float)
+    c = np.asarray(centers, float).reshape(-1, 3)
+    r = np.asarray(radii, float).reshape(-1)
+    x = c @ p[:, :3].T + p[:, 3]
+    m0 = p[:, :3] @ p[:, :3].T
+    r2 = r * r
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    return _read_back(r2 * m0[0, 0] - x0 * x0, r2 * m0[0, 1] - x0 * x1, r2 * m0[0, 2] - x0 * x2,
+                      r2 * m0[1, 1] - x1 * x1, r2 * m0[1, 2] - x1 * x2, r2 * m0[2, 2] - x2 * x2, x2)
 
 
 def project_dual_quadrics(p: np.ndarray, q: np.ndarray) -> ConicImage:

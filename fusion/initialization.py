@@ -343,3 +343,82 @@ def initialize_ellipsoid(
     return initialize_ellipsoid_detailed(
         cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg, camera_stack=camera_stack
     ).ellipsoid
+
+
+def initialize_ellipsoids_common(
+    stack: CameraStack,
+    views: np.ndarray,
+    ellipses: np.ndarray,
+    *,
+    min_ray_angle_deg: float = DEFAULT_MIN_RAY_ANGLE_DEG,
+    max_aspect: float = MAX_LINEAR_ASPECT,
+) -> list[Ellipsoid | None]:
+    """:func:`initialize_ellipsoid` of T tracks of the same view count n >= 3 at once, where it takes the common
+    path (the free linear solve gives a well-conditioned ellipsoid, method ``'linear'`` unclamped and unshrunk);
+    None for a track that takes any other path (a :class:`GeometryError`, the regularised solve, shrinking, the
+    sphere fallback): the caller solves those one by one. ``views`` (T, n) indexes ``stack``; ``ellipses`` (T, n, 5).
+
+    The same arithmetic as the one-track solve, batched over the tracks (numpy's stacked ``svd``, ``eigh``,
+    ``solve`` and ``inv``), so the ellipsoids agree with :func:`initialize_ellipsoid`'s to rounding.
+    """
+    views = np.asarray(views, np.int64)
+    t, n = views.shape
+    if n < 3:
+        raise ValueError(f"the batched solve needs >= 3 views per track, got {n}")
+    out: list[Ellipsoid | None] = [None] * t
+    if t == 0:
+        return out
+    raw = np.asarray(ellipses, float).reshape(t, n, 5)
+    sane = np.all(np.isfinite(raw), axis=(1, 2)) & np.all(raw[..., 2:4] > 0, axis=(1, 2))
+    if not sane.all():  # normalize_ellipses raises for these: the one-track solve reports them
+        idx = np.flatnonzero(sane)
+        for i, e in zip(idx.tolist(), initialize_ellipsoids_common(stack, views[idx], raw[idx], max_aspect=max_aspect,
+                                                                    min_ray_angle_deg=min_ray_angle_deg)):
+            out[i] = e
+        return out
+    ell = normalize_ellipses(raw.reshape(t * n, 5))
+    cams = stack.take(views.reshape(-1))  # (T n) cameras
+    origins, dirs = _viewing_rays(cams, ell)
+    origins, dirs = origins.reshape(t, n, 3), dirs.reshape(t, n, 3)  # (the rough radius only serves the other paths)
+    cross = np.cross(dirs[:, :, None, :], dirs[:, None, :, :])
+    good = np.sqrt((cross**2).sum(-1)).max(axis=(1, 2)) >= np.sin(np.radians(min_ray_angle_deg))
+    rough_center = np.stack([triangulate_rays(origins[i], dirs[i]) for i in range(t)])
+    w2c = cams.world_to_camera.reshape(t, n, 4, 4)
+    depths = np.stack([w2c[i, :, 2, :3] @ rough_center[i] for i in range(t)]) + w2c[:, :, 2, 3]
+    good &= np.all(depths > 0, axis=1)
+    k = cams.K.reshape(t, n, 3, 3)
+    world_scale = np.sqrt(np.mean(np.sum((origins - rough_center[:, None, :]) ** 2, axis=2), axis=1))
+    tw = np.zeros((t, 4, 4))
+    tw[:, [0, 1, 2], [0, 1, 2]] = 1.0 / world_scale[:, None]
+    tw[:, :3, 3] = -rough_center / world_scale[:, None]
+    tw[:, 3, 3] = 1.0
+    tw_inv = np.linalg.inv(tw)
+    system = _linear_systems(cams, ell, tw_inv, t, n)
+    _, _, vt = np.linalg.svd(system, full_matrices=False)
+    q = tw_inv @ np.einsum("tk,kij->tij", vt[:, -1, :10], QUADRIC_BASIS) @ np.swapaxes(tw_inv, 1, 2)
+    for i in np.flatnonzero(good):
+        sub = CameraStack(k[i], cams.P.reshape(t, n, 3, 4)[i], w2c[i], cams.camera_to_world.reshape(t, n, 4, 4)[i],
+                          cams.centers.reshape(t, n, 3)[i])
+        sol = _ellipsoid_from_solution(q[i], sub)
+        if sol is None or sol[1] or sol[2] or sol[0].radii.max() > max_aspect * sol[0].radii.min():
+            continue  # not the common path: the caller's one-track solve takes it
+        out[int(i)] = sol[0]
+    return out
+
+
+def _linear_systems(cams: CameraStack, ellipses: np.ndarray, tw_inv: np.ndarray, t: int, n: int) -> np.ndarray:
+    """:func:`_linear_system` of T tracks of n views each (cameras and ellipses in track order), (T, 6n, 10 + n)."""
+    h = _image_normalisation(ellipses)
+    p = (h @ cams.P).reshape(t, n, 3, 4) @ tw_inv[:, None]
+    p /= np.linalg.norm(p, axis=(2, 3), keepdims=True)
+    unit = ellipses.copy()
+    unit[:, :2] = 0.0
+    unit[:, 2:4] /= np.sqrt(0.5 * (ellipses[:, 2] ** 2 + ellipses[:, 3] ** 2))[:, None]
+    c = ellipse_to_dual_conic(unit)[:, _IU3[0], _IU3[1]] * _W3
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    g = projection_maps(p.reshape(t * n, 3, 4)) * _W3[None, :, None]
+    system = np.zeros((t, 6 * n, 10 + n))
+    system[:, :, :10] = g.reshape(t, 6 * n, 10)
+    rows = np.arange(6 * n)
+    system[:, rows, 10 + rows // 6] = -c.reshape(t, 6 * n)
+    return system

@@ -47,7 +47,7 @@ from quadric_slam.errors import GeometryError
 from quadric_slam.projection import project_dual_quadrics, sqrt_shape
 from quadric_slam.quadric_factor import sqrt_shape_matrix
 
-from .initialization import CameraStack, initialize_ellipsoid
+from .initialization import CameraStack, initialize_ellipsoid, initialize_ellipsoids_common
 
 
 @dataclass
@@ -199,6 +199,25 @@ class TrackVerifier:
         m = misfits(member_residuals(sub.P, ell, e), ell, self.config)
         return _Fit(e, dict(zip(views, m.tolist())), float(np.minimum(m * m, 1.0).sum()))
 
+    def fit_all(self, tracks: list[dict[int, int]]) -> list[_Fit]:
+        """:meth:`fit` of every track; tracks of the same view count (>= 3) share one batched closed-form solve
+        (:func:`fusion.initialization.initialize_ellipsoids_common`), and those it leaves to the one-track solve
+        (another path than the common one) take :meth:`fit`."""
+        fits: list[_Fit | None] = [None] * len(tracks)
+        by_count: dict[int, list[int]] = {}
+        for ti, tr in enumerate(tracks):
+            if len(tr) >= 3:
+                by_count.setdefault(len(tr), []).append(ti)
+        for group in by_count.values():
+            views = np.array([sorted(tracks[ti]) for ti in group], np.int64)
+            ell = np.stack([np.stack([self.ellipses[v][tracks[ti][v]] for v in vs]) for ti, vs in zip(group, views.tolist())])
+            solved = initialize_ellipsoids_common(self.stack, views, ell)
+            for ti, vs, e_obs, e in zip(group, views.tolist(), ell, solved):
+                if e is not None:
+                    m = misfits(member_residuals(self.stack.P[vs], e_obs, e), e_obs, self.config)
+                    fits[ti] = _Fit(e, dict(zip(vs, m.tolist())), float(np.minimum(m * m, 1.0).sum()))
+        return [f if f is not None else self.fit(tr) for f, tr in zip(fits, tracks)]
+
     def _two_view_ok(self, track: dict[int, int]) -> bool:
         (vi, di), (vj, dj) = sorted(track.items())
         return tangency_passes(self.cameras[vi], self.cameras[vj], self.ellipses[vi][di], self.ellipses[vj][dj], self.config)
@@ -210,7 +229,7 @@ class TrackVerifier:
         (None for two-view tracks or a failed fit).
         """
         tracks = [dict(t) for t in tracks]
-        fits = [self.fit(t) for t in tracks]
+        fits = self.fit_all(tracks)
         owner = self._owners(tracks)
         order = sorted(range(len(tracks)), key=lambda t: -max(fits[t].misfit.values(), default=0.0))
         for t in order:

@@ -31,7 +31,7 @@ on 7x7 RoIs; mask head: 4 conv layers of ``fpn_channels`` channels on 14x14
 RoIs (torchvision's MaskRCNNHeads, 256 channels in the paper's 256-channel FPN:
 we keep the head as wide as the FPN) and a 28x28 mask predictor.
 
-Predicted masks are pasted into the image by :func:`paste_masks_pixel_centres`,
+Predicted masks are pasted into the image by :func:`paste_masks_pixel_centers`,
 the exact inverse of how torchvision makes the mask targets (its own paste is
 half a pixel off against them). The transform's resize of boxes (``u * s``) is
 the one of torchvision; our dataset and inference feed images already at
@@ -148,7 +148,7 @@ def visible_part_targets(target: dict[str, Tensor], width: int, height: int) -> 
 # ----------------------------------------------------------------------------- mask pasting
 
 
-def paste_masks_pixel_centres(masks: Tensor, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
+def paste_masks_pixel_centers(masks: Tensor, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
     """Paste ``M x M`` box-relative masks ``(N, 1, M, M)`` into ``(N, 1, H, W)`` images.
 
     The inverse of how the mask targets are made (``roi_align`` with
@@ -181,7 +181,7 @@ def paste_masks_pixel_centres(masks: Tensor, boxes: Tensor, image_size: tuple[in
 
 class PixelCentreTransform(InputTransform):
     """torchvision's resize/normalise transform whose ``postprocess`` pastes masks with
-    :func:`paste_masks_pixel_centres` (boxes mapped back as torchvision does)."""
+    :func:`paste_masks_pixel_centers` (boxes mapped back as torchvision does)."""
 
     def postprocess(self, result, image_shapes, original_image_sizes):
         if self.training:
@@ -189,7 +189,7 @@ class PixelCentreTransform(InputTransform):
         for pred, im_s, o_im_s in zip(result, image_shapes, original_image_sizes):
             pred["boxes"] = resize_boxes(pred["boxes"], im_s, o_im_s)
             if "masks" in pred:
-                pred["masks"] = paste_masks_pixel_centres(pred["masks"], pred["boxes"], o_im_s)
+                pred["masks"] = paste_masks_pixel_centers(pred["masks"], pred["boxes"], o_im_s)
         return result
 
 

@@ -43,7 +43,7 @@ def visible_cell_mask(boxes: Tensor, square_boxes: Tensor, n: int) -> Tensor:
     return rows[:, :, None] & cols[:, None, :]
 
 
-def cell_centres(square_boxes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+def cell_centers(square_boxes: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """Pixel coordinates ``(x, y)``, each ``(N, n, n)``, of the cell centres of the grid over Q."""
     r = (square_boxes[:, 2] - square_boxes[:, 0]) / n
     t = torch.arange(n, device=square_boxes.device, dtype=square_boxes.dtype) + 0.5
@@ -57,7 +57,7 @@ def visible_ellipse_targets(ellipses: Tensor, boxes: Tensor, square_boxes: Tenso
     (cell centre inside the ellipse), cropped to the visible region ``boxes`` (cell centre inside
     the box). ``(N, n, n)`` float in {0, 1}. Vectorised over N.
     """
-    x, y = cell_centres(square_boxes, n)
+    x, y = cell_centers(square_boxes, n)
     e = ellipses[:, :, None, None]
     dx, dy = x - e[:, 0], y - e[:, 1]
     c, s = torch.cos(e[:, 4]), torch.sin(e[:, 4])

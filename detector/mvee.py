@@ -119,26 +119,26 @@ def khachiyan_mvee(
         u_all[active] = np.maximum(u, 0.0)
         active = active[~done]
     u = u_all
-    centre_n = np.einsum("bn,bni->bi", u, pn)  # c = P u
-    cov = np.einsum("bn,bni,bnj->bij", u, pn, pn) - centre_n[:, :, None] * centre_n[:, None, :]
+    center_n = np.einsum("bn,bni->bi", u, pn)  # c = P u
+    cov = np.einsum("bn,bni,bnj->bij", u, pn, pn) - center_n[:, :, None] * center_n[:, None, :]
     a_n = np.linalg.inv(cov) / d  # A = (1/d) (P diag(u) P^T - c c^T)^-1
     # make the ellipse enclose every point exactly (the iteration stops a hair short of that)
-    diff = pn - centre_n[:, None, :]
+    diff = pn - center_n[:, None, :]
     reach = np.einsum("bni,bij,bnj->bn", diff, a_n, diff).max(axis=1)
     a_n = a_n / np.maximum(reach, 1.0)[:, None, None]
-    centres = centre_n * scale[:, 0] + origin[:, 0]
+    centers = center_n * scale[:, 0] + origin[:, 0]
     a_mat = a_n / scale**2
     if single:
-        return centres[0], a_mat[0]
-    return centres, a_mat
+        return centers[0], a_mat[0]
+    return centers, a_mat
 
 
-def ellipse_from_center_and_matrix(centres: np.ndarray, a_mat: np.ndarray) -> np.ndarray:
+def ellipse_from_center_and_matrix(centers: np.ndarray, a_mat: np.ndarray) -> np.ndarray:
     """``(cx, cy, a, b, theta)`` of ``(x - c)^T A (x - c) = 1``: axes ``1/sqrt(eig(A))``.
 
     Vectorised over leading dimensions; the result is normalised (DESIGN.md).
     """
-    c = np.asarray(centres, float)
+    c = np.asarray(centers, float)
     a_mat = np.asarray(a_mat, float)
     eigval, eigvec = np.linalg.eigh(a_mat)  # ascending: eigval[..., 0] belongs to the major axis
     if np.any(eigval <= 0) or not np.all(np.isfinite(eigval)):
@@ -177,8 +177,8 @@ def minimum_volume_enclosing_ellipse(
     """
     p = np.asarray(points, dtype=float)
     hull = _hull_vertices(p)
-    centre, a_mat = khachiyan_mvee(hull, tol=tol, max_iterations=max_iterations)
-    return ellipse_from_center_and_matrix(centre, a_mat)
+    center, a_mat = khachiyan_mvee(hull, tol=tol, max_iterations=max_iterations)
+    return ellipse_from_center_and_matrix(center, a_mat)
 
 
 def minimum_volume_enclosing_ellipses(
@@ -196,11 +196,11 @@ def minimum_volume_enclosing_ellipses(
         return np.zeros((0, 5))
     n = max(len(h) for h in hulls)
     padded = np.stack([np.concatenate([h, np.repeat(h[:1], n - len(h), axis=0)]) for h in hulls])
-    centres, a_mat = khachiyan_mvee(padded, tol=tol, max_iterations=max_iterations)
-    return ellipse_from_center_and_matrix(centres, a_mat)
+    centers, a_mat = khachiyan_mvee(padded, tol=tol, max_iterations=max_iterations)
+    return ellipse_from_center_and_matrix(centers, a_mat)
 
 
-def mask_boundary_centres(mask: np.ndarray) -> np.ndarray:
+def mask_boundary_centers(mask: np.ndarray) -> np.ndarray:
     """Pixel centres ``(K, 2)`` in (u, v) of the mask's boundary pixels.
 
     A boundary pixel is a mask pixel with a 4-neighbour outside the mask (or
@@ -218,10 +218,10 @@ def mask_boundary_centres(mask: np.ndarray) -> np.ndarray:
     return np.stack([u, v], axis=1).astype(float)
 
 
-def _pixel_corners(centres: np.ndarray) -> np.ndarray:
+def _pixel_corners(centers: np.ndarray) -> np.ndarray:
     """The four corners of each pixel square ``[u +- 0.5] x [v +- 0.5]``, ``(4K, 2)``."""
     offsets = HALF_PIXEL * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-    return (centres[:, None, :] + offsets[None]).reshape(-1, 2)
+    return (centers[:, None, :] + offsets[None]).reshape(-1, 2)
 
 
 def _is_collinear(points: np.ndarray) -> bool:
@@ -233,10 +233,10 @@ def _is_collinear(points: np.ndarray) -> bool:
 
 def mask_fit_points(mask: np.ndarray) -> np.ndarray:
     """The points whose MVEE is the mask's ellipse (see :func:`mask_to_ellipse`)."""
-    centres = mask_boundary_centres(mask)
-    if len(centres) == 0:
+    centers = mask_boundary_centers(mask)
+    if len(centers) == 0:
         raise GeometryError("mask is empty: no ellipse to fit")
-    return _pixel_corners(centres) if _is_collinear(centres) else centres
+    return _pixel_corners(centers) if _is_collinear(centers) else centers
 
 
 def mask_to_ellipse(mask: np.ndarray, tol: float = DEFAULT_TOLERANCE) -> np.ndarray:

@@ -61,7 +61,7 @@ def random_cluster(rng: np.random.Generator, n_objects: int, radius_range=(0.02,
     spheres ``gap`` m apart) in a random direction, retrying on overlap.
     """
     objs: list[Ellipsoid] = []
-    centres = np.zeros((0, 3))
+    centers = np.zeros((0, 3))
     bounds = np.zeros(0)
     while len(objs) < n_objects:
         r_mean = rng.uniform(*radius_range)
@@ -75,23 +75,23 @@ def random_cluster(rng: np.random.Generator, n_objects: int, radius_range=(0.02,
                 k = rng.integers(len(objs))
                 u = rng.normal(size=3)
                 u /= np.linalg.norm(u)
-                c = centres[k] + u * (bounds[k] + bound + gap)
-            if len(objs) == 0 or np.all(np.linalg.norm(centres - c, axis=1) >= bounds + bound + gap * 0.99):
+                c = centers[k] + u * (bounds[k] + bound + gap)
+            if len(objs) == 0 or np.all(np.linalg.norm(centers - c, axis=1) >= bounds + bound + gap * 0.99):
                 break
         else:
             continue
         objs.append(Ellipsoid(c, radii, random_rotation(rng)))
-        centres = np.vstack([centres, c])
+        centers = np.vstack([centers, c])
         bounds = np.append(bounds, bound)
-    shift = centres.mean(axis=0)
+    shift = centers.mean(axis=0)
     return [Ellipsoid(o.center - shift, o.radii, o.rotation) for o in objs]
 
 
 def ring_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views: int, width: int = 320, height: int = 240,
                  distance_range=(0.3, 1.5), hfov_deg: float = 60.0, elevation_deg=(-20.0, 50.0)) -> dict[str, Camera]:
     """``n_views`` cameras around the cluster (azimuths spread evenly with jitter), 0.3-1.5 m beyond its edge."""
-    centres = np.stack([e.center for e in ellipsoids])
-    extent = float(np.max(np.linalg.norm(centres, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))
+    centers = np.stack([e.center for e in ellipsoids])
+    extent = float(np.max(np.linalg.norm(centers, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))
     f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
     k = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     # keep the cluster inside the field of view: distance to the centre >= extent / sin(half the vertical fov)
@@ -121,21 +121,21 @@ def fruit_cluster(rng: np.random.Generator, n_objects: int, gap: float = 0.0) ->
     radii = [sample_radii(rng, k) for k in kinds]
     rots = [sample_rotation(rng, k) for k in kinds]
     bound = np.array([r.max() for r in radii])
-    centres = np.zeros((n_objects, 3))
+    centers = np.zeros((n_objects, 3))
     for i in range(1, n_objects):
         for _ in range(500):
             k = int(rng.integers(i))
             u = rng.normal(size=3)
             u /= np.linalg.norm(u)
-            c = centres[k] + u * (bound[k] + bound[i] + gap)
-            if np.all(np.linalg.norm(centres[:i] - c, axis=1) >= bound[:i] + bound[i] + gap * 0.99 - 1e-9):
+            c = centers[k] + u * (bound[k] + bound[i] + gap)
+            if np.all(np.linalg.norm(centers[:i] - c, axis=1) >= bound[:i] + bound[i] + gap * 0.99 - 1e-9):
                 break
         else:  # crowded: push the last try outward until it is clear
-            while np.any(np.linalg.norm(centres[:i] - c, axis=1) < bound[:i] + bound[i] + gap * 0.99 - 1e-9):
+            while np.any(np.linalg.norm(centers[:i] - c, axis=1) < bound[:i] + bound[i] + gap * 0.99 - 1e-9):
                 c = c + u * 0.25 * bound[i]
-        centres[i] = c
-    centres -= centres.mean(axis=0)
-    return [Ellipsoid(c, r, q) for c, r, q in zip(centres, radii, rots)], kinds
+        centers[i] = c
+    centers -= centers.mean(axis=0)
+    return [Ellipsoid(c, r, q) for c, r, q in zip(centers, radii, rots)], kinds
 
 
 def cone_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views: int, cone_deg: float = 45.0,
@@ -149,8 +149,8 @@ def cone_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views:
     beyond the cluster's edge, the focal length chosen so that the cluster's bounding radius covers
     ``fill`` (drawn) of the half-image at ``d0``, each view at ``d0`` x 0.85-1.15, roll -10..10 deg.
     """
-    centres = np.stack([e.center for e in ellipsoids])
-    extent = float(np.max(np.linalg.norm(centres, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))
+    centers = np.stack([e.center for e in ellipsoids])
+    extent = float(np.max(np.linalg.norm(centers, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))
     d0 = extent + rng.uniform(0.3, max(0.3, 1.5 - extent))
     f = rng.uniform(*fill) * 0.5 * min(width, height) * d0 / extent
     k = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])

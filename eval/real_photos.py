@@ -196,8 +196,8 @@ def threshold_metrics(images: Sequence[SplitImage], kind: str, score_thresh: flo
            "tp": tp, "fp": fp, "fn": fn, "ignored_predictions": n_ignored_pred, "ignored_gt": n_ignored_gt,
            "precision": precision, "recall": recall, "f1": f1}
     if kind != "boxes":
-        out["median_centre_error_px"] = float(np.median(err_px)) if err_px else None
-        out["median_centre_error_frac_radius"] = float(np.median(err_frac)) if err_frac else None
+        out["median_center_error_px"] = float(np.median(err_px)) if err_px else None
+        out["median_center_error_frac_radius"] = float(np.median(err_frac)) if err_frac else None
     return out
 
 
@@ -442,8 +442,8 @@ def metrics_markdown(m: dict) -> str:
              "| precision | recall | F1 | TP | FP | FN | ignored GT (slivers) | median centre error (px) | (fraction of radius) |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
              f"| {_fmt(t['precision'], True)} | {_fmt(t['recall'], True)} | {_fmt(t['f1'], True)} | {t['tp']} | "
-             f"{t['fp']} | {t['fn']} | {t['ignored_gt']} | {_fmt(t.get('median_centre_error_px'))} | "
-             f"{_fmt_frac(t.get('median_centre_error_frac_radius'))} |",
+             f"{t['fp']} | {t['fn']} | {t['ignored_gt']} | {_fmt(t.get('median_center_error_px'))} | "
+             f"{_fmt_frac(t.get('median_center_error_frac_radius'))} |",
              "", "Precision, recall and F1 in percent.", "",
              "## Box AP (all scores)", "", "| AP<sub>50</sub> | AP<sub>75</sub> | AP<sub>50:95</sub> |",
              "|---:|---:|---:|",

@@ -34,7 +34,7 @@ class ConicImage:
     """The images of dual quadrics in cameras (leading axes ``...`` as broadcast from ``P`` and ``Q*``).
 
     ``dual_conic`` (..., 3, 3): ``C* = P Q* P^T`` (scale of ``Q*[3,3] = -1``). ``depth`` (...): the centre's
-    camera depth, metres. ``valid`` (...): the validity rule of the module docstring. ``centre`` (..., 2)
+    camera depth, metres. ``valid`` (...): the validity rule of the module docstring. ``center`` (..., 2)
     and ``shape`` (..., 2, 2): the ellipse's centre and ``M`` (pixels); where not ``valid`` they hold
     finite placeholders (centre 0, shape identity) that callers must not use.
     """
@@ -42,8 +42,14 @@ class ConicImage:
     dual_conic: np.ndarray
     depth: np.ndarray
     valid: np.ndarray
-    centre: np.ndarray
+    center: np.ndarray
     shape: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The old name of :attr:`center`, read by fusion/association.py, fusion/verification.py and
+        quadric_slam/quadric_factor.py until they say ``center`` (then this goes)."""
+        return self.center
 
 
 def dual_conic(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

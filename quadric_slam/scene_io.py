@@ -441,12 +441,12 @@ def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tup
             focals.append(focals[0])
         else:
             raise InputError(file, entry, "fl_x", "missing (give fl_x or camera_angle_x)")
-    centre = []
+    center = []
     for key, size in (("cx", w), ("cy", h)):
         value, where = get(key)
         c = 0.5 * size if value is None else _number(value, file, where, key)
-        centre.append(c - NERFSTUDIO_PIXEL_OFFSET)
-    k = np.array([[focals[0], 0.0, centre[0]], [0.0, focals[1], centre[1]], [0.0, 0.0, 1.0]])
+        center.append(c - NERFSTUDIO_PIXEL_OFFSET)
+    k = np.array([[focals[0], 0.0, center[0]], [0.0, focals[1], center[1]], [0.0, 0.0, 1.0]])
     return k, w, h, (dist if np.any(dist) else None)
 
 

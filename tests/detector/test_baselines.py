@@ -12,7 +12,7 @@ from detector.baselines import (
     build_detector,
     clip_boxes_to_extent,
     ellipse_bboxes,
-    paste_masks_pixel_centres,
+    paste_masks_pixel_centers,
     rasterize_ellipses,
     visible_part_targets,
     whole_object_targets,
@@ -140,7 +140,7 @@ def test_pasting_inverts_the_mask_targets():
     t = whole_object_targets({"ellipses": torch.tensor(truth, dtype=torch.float32), "boxes": torch.zeros(n, 4),
                               "labels": torch.ones(n, dtype=torch.int64)}, 128, 128)
     targets = project_masks_on_boxes(t["masks"], t["boxes"], torch.arange(n), 28)[:, None]
-    ours = masks_to_ellipses((paste_masks_pixel_centres(targets, t["boxes"], (128, 128))[:, 0] >= 0.5).numpy())
+    ours = masks_to_ellipses((paste_masks_pixel_centers(targets, t["boxes"], (128, 128))[:, 0] >= 0.5).numpy())
     theirs = masks_to_ellipses((paste_masks_in_image(targets, t["boxes"], (128, 128))[:, 0] >= 0.5).numpy())
     assert np.abs(np.mean(ours[:, :2] - truth[:, :2], axis=0)).max() < 0.1
     assert ellipse_iou(ours, truth).mean() > 0.96

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from detector.mvee import (
     ellipse_from_center_and_matrix,
     khachiyan_mvee,
-    mask_boundary_centres,
+    mask_boundary_centers,
     mask_to_ellipse,
     masks_to_ellipses,
     minimum_volume_enclosing_ellipse,
@@ -144,7 +144,7 @@ def test_rasterised_ellipses_are_recovered():
     assert ellipse_iou(est, truth).min() > 0.93
 
 
-def test_mask_ellipse_encloses_the_pixel_centres():
+def test_mask_ellipse_encloses_the_pixel_centers():
     rng = np.random.default_rng(2)
     mask = np.zeros((40, 50), bool)
     mask[5:20, 10:30] = rng.uniform(size=(15, 20)) > 0.3
@@ -153,10 +153,10 @@ def test_mask_ellipse_encloses_the_pixel_centres():
     assert np.all(_conic_values(est, np.stack([u, v], 1).astype(float)) <= 1e-9)
 
 
-def test_boundary_centres_are_the_outline():
+def test_boundary_centers_are_the_outline():
     mask = np.zeros((6, 7), bool)
     mask[1:5, 2:6] = True  # a 4 x 4 block: 12 boundary pixels, 4 interior
-    pts = mask_boundary_centres(mask)
+    pts = mask_boundary_centers(mask)
     assert len(pts) == 12
     assert {(2.0, 1.0), (5.0, 4.0)} <= {tuple(p) for p in pts}
     assert (3.0, 2.0) not in {tuple(p) for p in pts}

@@ -252,13 +252,13 @@ def test_unknown_ellipse_placeholder_is_finite():
 
 def test_a_12_megapixel_photo_with_big_fruit():
     # 4000 x 3000 with fruit 300 px across: the 1/9 probe sees them at about 33 px and is reused
-    centres = [(600 + 700 * i, 700 + 800 * j) for i in range(4) for j in range(3)]
-    img = disc_image(4000, 3000, [(x, y, 150) for x, y in centres])
+    centers = [(600 + 700 * i, 700 + 800 * j) for i in range(4) for j in range(3)]
+    img = disc_image(4000, 3000, [(x, y, 150) for x, y in centers])
     out = blob_detector(tile=640, overlap=160).predict([img])[0]
     assert out["scale"] == pytest.approx(1 / 9)
-    assert len(out["scores"]) == len(centres)
+    assert len(out["scores"]) == len(centers)
     got = out["ellipses"][np.lexsort(np.round(out["ellipses"][:, :2] / 50).T)]
-    want = np.array(sorted(centres, key=lambda c: (c[1], c[0])), float)
+    want = np.array(sorted(centers, key=lambda c: (c[1], c[0])), float)
     assert np.abs(got[:, :2] - want).max() < 3.0 and np.abs(got[:, 2] - 150).max() < 6.0
 
 

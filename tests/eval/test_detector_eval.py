@@ -37,8 +37,8 @@ def test_sigma_calibration_recovers_gaussian_and_laplace_shares():
     n_img, per = 120, 10
     gts = []
     for _ in range(n_img):
-        centres = np.stack(np.meshgrid(np.arange(per // 2) * 130 + 70, [80, 250]), -1).reshape(-1, 2)
-        e = np.column_stack([centres, rng.uniform(45, 55, per), rng.uniform(28, 32, per), rng.uniform(-1.2, 1.2, per)])
+        centers = np.stack(np.meshgrid(np.arange(per // 2) * 130 + 70, [80, 250]), -1).reshape(-1, 2)
+        e = np.column_stack([centers, rng.uniform(45, 55, per), rng.uniform(28, 32, per), rng.uniform(-1.2, 1.2, per)])
         gts.append(e)
     gt = parse_ground_truth(_coco(gts))
     sigma = np.array([0.8, 0.6, 0.5, 0.4, 0.02])

@@ -82,15 +82,15 @@ def test_match_boxes_follows_the_engine_rule():
         assert len({g for _, g in pairs}) == len(pairs)
 
 
-def test_centre_error_fraction_of_radius():
+def test_center_error_fraction_of_radius():
     gt_e = [[50, 40, 10, 10, 0.0]]
     gt_b = [[40, 30, 60, 50]]
     pred_e = [[53, 40, 10, 10, 0.0]]  # 3 px off: 0.3 of the radius
     im = _image(gt_b, [0.9], np.zeros((1, 4)), gt_e, pred_e)
     m = rp.threshold_metrics([im], "circles")
     assert m["tp"] == 1
-    assert m["median_centre_error_px"] == pytest.approx(3.0)
-    assert m["median_centre_error_frac_radius"] == pytest.approx(0.3)
+    assert m["median_center_error_px"] == pytest.approx(3.0)
+    assert m["median_center_error_frac_radius"] == pytest.approx(0.3)
 
 
 def test_ellipse_box_of_a_rotated_ellipse_and_clipping():
@@ -176,7 +176,7 @@ def test_real_photos_on_a_circle_split(tmp_path, fake_detector):
     assert m["split_kind"] == "circles" and m["n_images"] == 2 and m["n_gt"] == 4
     t = m["at_threshold"]
     assert t["f1"] == 1.0 and t["precision"] == 1.0 and t["recall"] == 1.0
-    assert t["median_centre_error_px"] == 0.0 and t["median_centre_error_frac_radius"] == 0.0
+    assert t["median_center_error_px"] == 0.0 and t["median_center_error_frac_radius"] == 0.0
     assert m["box_ap"]["AP50"] == pytest.approx(100.0)
     em = m["ellipse_metrics"]
     assert em["AP_star"] == pytest.approx(100.0) and em["MR_star"] == pytest.approx(0.0, abs=1e-6)
@@ -198,7 +198,7 @@ def test_real_photos_on_a_box_only_split(tmp_path, fake_detector):
     m = json.loads((out / "metrics.json").read_text())
     assert m["split_kind"] == "boxes" and m["ellipse_metrics"] is None
     t = m["at_threshold"]
-    assert t["f1"] == 1.0 and t["ignored_gt"] == 1 and "median_centre_error_px" not in t
+    assert t["f1"] == 1.0 and t["ignored_gt"] == 1 and "median_center_error_px" not in t
     assert m["box_ap"]["AP50"] == pytest.approx(100.0)
     assert not (out / "detections.png").exists()
 

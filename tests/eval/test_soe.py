@@ -56,7 +56,7 @@ def test_visibility_in_range_and_annotations_agree(seed):
         assert -np.pi / 2 < e[4] <= np.pi / 2
 
 
-def test_triangle_masks_use_pixel_centres():
+def test_triangle_masks_use_pixel_centers():
     tri = np.array([[[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]]])
     m = soe.triangle_masks(tri, 16)[0]
     u, v = np.meshgrid(np.arange(16), np.arange(16))

@@ -144,10 +144,10 @@ def test_many_views_uses_partner_pairs_and_still_associates():
 def test_project_spheres_matches_project_ellipsoids(x, y, z, r):
     scene = make_scene(7, n_objects=2, n_views=1)
     cam = next(iter(scene.cameras.values()))
-    centre = cam.camera_to_world[:3, :3] @ np.array([x, y, z]) + cam.center
-    pred, valid = project_spheres(cam, centre[None], np.array([r]))
+    center = cam.camera_to_world[:3, :3] @ np.array([x, y, z]) + cam.center
+    pred, valid = project_spheres(cam, center[None], np.array([r]))
     assert valid[0]
-    ref = project_ellipsoids([Ellipsoid(centre, np.full(3, r), np.eye(3))], cam)
+    ref = project_ellipsoids([Ellipsoid(center, np.full(3, r), np.eye(3))], cam)
     assert np.allclose(pred[0, :4], ref[0, :4], atol=1e-6)
 
 

@@ -74,15 +74,15 @@ def test_assign_component_matches_the_dense_hungarian(seed, rows, cols):
     assert got == [(int(r_ids[r]), int(c_ids[c])) for r, c in zip(rr, cc) if sub[r, c] < 0.45]
 
 
-def test_sphere_images_are_the_projected_ellipses_centres_and_mean_radii():
+def test_sphere_images_are_the_projected_ellipses_centers_and_mean_radii():
     scene = make_scene(3, n_objects=5, n_views=2)
     cam = next(iter(scene.cameras.values()))
     rng = np.random.default_rng(0)
-    centres = cam.center + (cam.camera_to_world[:3, :3] @ np.stack([rng.uniform(-0.2, 0.2, 50), rng.uniform(-0.2, 0.2, 50),
+    centers = cam.center + (cam.camera_to_world[:3, :3] @ np.stack([rng.uniform(-0.2, 0.2, 50), rng.uniform(-0.2, 0.2, 50),
                                                                     rng.uniform(-0.1, 1.0, 50)])).T
     radii = rng.uniform(0.01, 0.08, 50)
-    pred, valid = sphere_images(cam.P, centres, radii)
-    ell, valid_ref = project_spheres(cam, centres, radii)
+    pred, valid = sphere_images(cam.P, centers, radii)
+    ell, valid_ref = project_spheres(cam, centers, radii)
     np.testing.assert_array_equal(valid, valid_ref)
     assert (~valid).any() and valid.any()
     np.testing.assert_allclose(pred[valid, :2], ell[valid, :2], rtol=1e-10, atol=1e-8)

@@ -60,7 +60,7 @@ def test_exact_projections_give_the_exact_ellipsoid(seed, n_views):
 
 
 def test_noisy_initialisation_is_close():
-    centre_err, radius_err = [], []
+    center_err, radius_err = [], []
     for seed in range(20):
         rng = np.random.default_rng(100 + seed)
         true = random_ellipsoid(rng, radius_range=(0.03, 0.06))
@@ -68,9 +68,9 @@ def test_noisy_initialisation_is_close():
         ellipses = noisy(np.stack([true.project(c) for c in cams]), rng, 1.0)
         est = initialize_ellipsoid(cams, ellipses)
         assert _in_front_of_all(est, cams)
-        centre_err.append(np.linalg.norm(est.center - true.center))
+        center_err.append(np.linalg.norm(est.center - true.center))
         radius_err.append(np.abs(np.sort(est.radii) - np.sort(true.radii)).max() / true.radii.max())
-    assert np.median(centre_err) < 0.004 and max(centre_err) < 0.015  # metres, objects 0.3-1.5 m away
+    assert np.median(center_err) < 0.004 and max(center_err) < 0.015  # metres, objects 0.3-1.5 m away
     assert np.median(radius_err) < 0.1
 
 

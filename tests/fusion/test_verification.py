@@ -119,7 +119,7 @@ def test_epipolar_tangency_is_exact_for_one_ellipsoid_and_fails_for_a_neighbour(
     assert not tangency_passes(cams[0], cams[1], ells[0][tracks[a][0]], ells[1][tracks[b][1]], exact)
 
 
-def test_member_residuals_are_pixels_of_centre_offset():
+def test_member_residuals_are_pixels_of_center_offset():
     scene = make_scene(5, n_objects=1, n_views=3, width=320, height=240, cone_deg=40)
     names, cams, ells = _lists(scene)
     e = np.stack([x[0] for x in ells])

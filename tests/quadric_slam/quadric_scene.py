@@ -49,6 +49,6 @@ def grid_objects(rng: np.random.Generator, n: int, spacing: float = 0.12) -> lis
     """``n`` non-overlapping ellipsoids (radii 2-4 cm) on a jittered grid centred at the origin."""
     side = int(np.ceil(n ** (1 / 3)))
     idx = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
-    centres = (idx - (side - 1) / 2) * spacing + rng.uniform(-0.01, 0.01, size=(n, 3))
+    centers = (idx - (side - 1) / 2) * spacing + rng.uniform(-0.01, 0.01, size=(n, 3))
     return [Ellipsoid(c, rng.uniform(0.02, 0.04, 3), Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix())
-            for c in centres]
+            for c in centers]

@@ -9,10 +9,10 @@ from quadric_slam.camera import Camera, look_at
 
 
 @st.composite
-def ellipses(draw, centre=500.0, axis_min=0.5, axis_max=300.0, max_ratio=50.0):
+def ellipses(draw, center=500.0, axis_min=0.5, axis_max=300.0, max_ratio=50.0):
     """Normalised ellipses (cx, cy, a, b, theta): a in [axis_min, axis_max], a/b in [1, max_ratio]."""
-    cx = draw(st.floats(-centre, centre))
-    cy = draw(st.floats(-centre, centre))
+    cx = draw(st.floats(-center, center))
+    cy = draw(st.floats(-center, center))
     a = draw(st.floats(axis_min, axis_max))
     ratio = draw(st.floats(1.0, max_ratio))
     b = max(a / ratio, axis_min)

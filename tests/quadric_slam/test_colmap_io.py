@@ -63,9 +63,9 @@ def _localize(scene_dir: Path, poses: Path, out: Path, *extra: str) -> dict:
 def _assert_same_ellipsoids(doc: dict, ref: dict, scale: float = 1.0, atol: float = 1e-6) -> None:
     """Every ellipsoid of ``ref`` (scaled by ``scale``) has one in ``doc`` with the same centre and radii."""
     assert len(doc["ellipsoids"]) == len(ref["ellipsoids"])
-    centres = np.array([e["center"] for e in doc["ellipsoids"]])
+    centers = np.array([e["center"] for e in doc["ellipsoids"]])
     for r in ref["ellipsoids"]:
-        k = int(np.argmin(np.linalg.norm(centres - scale * np.asarray(r["center"]), axis=1)))
+        k = int(np.argmin(np.linalg.norm(centers - scale * np.asarray(r["center"]), axis=1)))
         np.testing.assert_allclose(doc["ellipsoids"][k]["center"], scale * np.asarray(r["center"]), atol=atol)
         np.testing.assert_allclose(np.sort(doc["ellipsoids"][k]["radii"]), scale * np.sort(r["radii"]), atol=atol)
 

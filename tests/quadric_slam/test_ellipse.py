@@ -65,8 +65,8 @@ def test_conic_and_dual_conic_are_inverse_and_boundary_is_zero(e):
     x = np.concatenate([pts, np.ones((16, 1))], axis=1)
     # x^T C x = (x-c)^T M^-1 (x-c) - 1: zero on the boundary, -1 at the centre
     np.testing.assert_allclose(np.einsum("ni,ij,nj->n", x, c, x), 0.0, atol=1e-6)
-    centre = np.array([e[0], e[1], 1.0])
-    assert centre @ c @ centre == pytest.approx(-1.0, abs=1e-6)
+    center = np.array([e[0], e[1], 1.0])
+    assert center @ c @ center == pytest.approx(-1.0, abs=1e-6)
 
 
 def test_round_trip_is_vectorised():

@@ -14,8 +14,8 @@ SETTINGS = settings(max_examples=40, deadline=None)
 
 
 @SETTINGS
-@given(ellipses(centre=300.0, axis_min=1.0, axis_max=200.0, max_ratio=20.0),
-       ellipses(centre=300.0, axis_min=1.0, axis_max=200.0, max_ratio=20.0),
+@given(ellipses(center=300.0, axis_min=1.0, axis_max=200.0, max_ratio=20.0),
+       ellipses(center=300.0, axis_min=1.0, axis_max=200.0, max_ratio=20.0),
        st.floats(-1e4, 1e4), st.floats(-1e4, 1e4))
 def test_iou_symmetric_bounded_translation_invariant(e1, e2, du, dv):
     iou = float(ellipse_iou(e1, e2))
@@ -27,7 +27,7 @@ def test_iou_symmetric_bounded_translation_invariant(e1, e2, du, dv):
 
 
 @SETTINGS
-@given(ellipses(centre=100.0, axis_min=1.0, axis_max=100.0))
+@given(ellipses(center=100.0, axis_min=1.0, axis_max=100.0))
 def test_disjoint_ellipses_have_zero_iou(e):
     far = e + np.array([2.01 * e[2] + 1.0, 0.0, 0.0, 0.0, 0.0])
     assert float(ellipse_iou(e, far)) == 0.0
@@ -53,8 +53,8 @@ def test_nested_ellipses_analytic():
 
 
 @settings(max_examples=15, deadline=None)
-@given(ellipses(centre=40.0, axis_min=40.0, axis_max=110.0, max_ratio=2.5),
-       ellipses(centre=40.0, axis_min=40.0, axis_max=110.0, max_ratio=2.5))
+@given(ellipses(center=40.0, axis_min=40.0, axis_max=110.0, max_ratio=2.5),
+       ellipses(center=40.0, axis_min=40.0, axis_max=110.0, max_ratio=2.5))
 def test_exact_iou_agrees_with_pixel_iou(e1, e2):
     offset = np.array([160.0, 160.0, 0, 0, 0])  # the whole ellipses lie in a 320 x 320 image
     pixel = ellipse_mask_iou(e1 + offset, e2 + offset, 320, 320)

@@ -39,12 +39,12 @@ def rim_points(ell: Ellipsoid, eye: np.ndarray, n: int = 48) -> np.ndarray:
 def scenes(draw):
     """An ellipsoid near the origin and a look_at camera in front of it (clear of it by a margin)."""
     radii = np.array([draw(st.floats(0.05, 1.0)) for _ in range(3)])
-    centre = np.array([draw(st.floats(-0.5, 0.5)) for _ in range(3)])
-    ell = Ellipsoid(centre, radii, draw(rotations()))
+    center = np.array([draw(st.floats(-0.5, 0.5)) for _ in range(3)])
+    ell = Ellipsoid(center, radii, draw(rotations()))
     direction = draw(unit_vectors())
     distance = radii.max() * draw(st.floats(1.5, 12.0)) + 0.2
     offset = np.array([draw(st.floats(-0.2, 0.2)) for _ in range(3)]) * distance
-    cam = camera_looking_at(centre, direction, distance, focal=draw(st.floats(200.0, 1200.0)), offset=offset)
+    cam = camera_looking_at(center, direction, distance, focal=draw(st.floats(200.0, 1200.0)), offset=offset)
     return ell, cam
 
 
@@ -97,10 +97,10 @@ def test_projection_known_sphere():
 @SETTINGS
 @given(rotations(), st.lists(st.floats(0.05, 3.0), min_size=3, max_size=3), st.lists(st.floats(-5, 5), min_size=3, max_size=3),
        st.floats(-10, 10).filter(lambda s: abs(s) > 1e-3))
-def test_dual_quadric_round_trip(rot, radii, centre, scale):
-    q = dual_quadric_from_parts(np.array(centre), np.array(radii), rot)
+def test_dual_quadric_round_trip(rot, radii, center, scale):
+    q = dual_quadric_from_parts(np.array(center), np.array(radii), rot)
     c, r, r_rot = parts_from_dual_quadric(scale * q)
-    np.testing.assert_allclose(c, centre, atol=1e-9)
+    np.testing.assert_allclose(c, center, atol=1e-9)
     np.testing.assert_allclose(r, np.sort(radii)[::-1], rtol=1e-9)
     assert is_rotation(r_rot)
     np.testing.assert_allclose(dual_quadric_from_parts(c, r, r_rot), q, atol=1e-8 * max(1.0, np.abs(q).max()))

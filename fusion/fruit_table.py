@@ -46,7 +46,8 @@ def _sigmas(cov: np.ndarray | None) -> tuple[float | None, float | None]:
     return pos, size
 
 
-def fruit_rows(objects: Sequence, detections: Mapping[str, Sequence[Detection]], report: dict | None = None) -> list[dict]:
+def fruit_rows(objects: Sequence, detections: Mapping[str, Sequence[Detection]],
+               report: dict | None = None) -> list[dict]:
     """One dict per localized object (``fusion.pipeline.LocalizedObject``), keys :data:`BASE_COLUMNS`
     (+ :data:`GT_COLUMNS` when ``report`` from :func:`fusion.report.build_report` is given)."""
     by_id = {r["id"]: r for r in report["objects"]} if report else {}
@@ -105,7 +106,8 @@ def summary_markdown(rows: list[dict], n_unlocalized: int, units_note: str = "")
     vol = np.array([r["volume_cm3"] for r in rows])
     sig = [r["sigma_position_mm"] for r in rows if r["sigma_position_mm"] is not None]
     para = (f"{len(rows)} fruit localized. Mean diameter: median {np.median(d):.0f} mm "
-            f"(range {d.min():.0f}-{d.max():.0f} mm, interquartile {np.percentile(d, 25):.0f}-{np.percentile(d, 75):.0f} mm); "
+            f"(range {d.min():.0f}-{d.max():.0f} mm, "
+            f"interquartile {np.percentile(d, 25):.0f}-{np.percentile(d, 75):.0f} mm); "
             f"total volume {vol.sum():.0f} cm^3.")
     if sig:
         worst = max(rows, key=lambda r: r["sigma_position_mm"] or 0.0)
@@ -116,14 +118,16 @@ def summary_markdown(rows: list[dict], n_unlocalized: int, units_note: str = "")
     if units_note:
         para += " " + units_note
     lines += [para, "", "![fruit sizes](fruit_sizes.png)", "",
-              "| id | centre x, y, z (m) | diameters (mm) | volume (cm^3) | 1-sigma position (mm) | 1-sigma size (%) | views | mean score |",
+              "| id | centre x, y, z (m) | diameters (mm) | volume (cm^3) | 1-sigma position (mm) | 1-sigma size (%) "
+              "| views | mean score |",
               "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         sp = "" if r["sigma_position_mm"] is None else f"{r['sigma_position_mm']:.1f}"
         ss = "" if r["sigma_size_percent"] is None else f"{r['sigma_size_percent']:.1f}"
         ms = "" if r["mean_score"] is None else f"{r['mean_score']:.2f}"
         lines.append(f"| {r['id']} | {r['x_m']:.3f}, {r['y_m']:.3f}, {r['z_m']:.3f} | "
-                     f"{r['diameter0_mm']:.0f} x {r['diameter1_mm']:.0f} x {r['diameter2_mm']:.0f} | {r['volume_cm3']:.0f} | "
+                     f"{r['diameter0_mm']:.0f} x {r['diameter1_mm']:.0f} x {r['diameter2_mm']:.0f} | "
+                     f"{r['volume_cm3']:.0f} | "
                      f"{sp} | {ss} | {r['views']} | {ms} |")
     lines += ["", "Columns and conventions: `fruit.csv` (documented in the README, section *Results files*).", ""]
     return "\n".join(lines)
@@ -131,13 +135,13 @@ def summary_markdown(rows: list[dict], n_unlocalized: int, units_note: str = "")
 
 def sizes_plot_png(rows: list[dict]) -> bytes:
     """A histogram of the fruit's mean diameters (mm) as PNG bytes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure  # not pyplot: no global state, and a shorter import
 
     d = [np.mean([r[f"diameter{i}_mm"] for i in range(3)]) for r in rows]
-    fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
+    fig = Figure(figsize=(5, 3), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     if d:
         ax.hist(d, bins=min(20, max(5, len(d) // 2)), color="#c8553d", edgecolor="white")
     ax.set_xlabel("mean diameter (mm)")
@@ -146,7 +150,6 @@ def sizes_plot_png(rows: list[dict]) -> bytes:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    plt.close(fig)
     return buf.getvalue()
 
 

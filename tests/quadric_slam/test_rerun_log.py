@@ -4,12 +4,13 @@ from __future__ import annotations
 import numpy as np
 import rerun as rr
 import trimesh
+from scipy.spatial import cKDTree
 from rerun.chunk import RrdReader
 
 from quadric_slam import rerun_log
 from quadric_slam.camera import Camera, look_at
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
-from quadric_slam.mesh_export import ellipsoids_mesh, export_ellipsoids
+from quadric_slam.mesh_export import ellipsoids_mesh, export_ellipsoids, unit_icosphere
 
 
 def _scene():
@@ -100,9 +101,27 @@ def test_mesh_export_per_object_colours(tmp_path):
     first = mesh.vertices[:nv]
     local = (first - objs[0].center) @ objs[0].rotation
     assert np.allclose(np.sum((local / objs[0].radii) ** 2, axis=1), 1.0, atol=1e-9)  # on the surface
-    assert np.array_equal(mesh.visual.vertex_colors[0, :3], colours[0])
-    assert np.array_equal(mesh.visual.vertex_colors[-1, :3], colours[1])
+    assert np.array_equal(mesh.vertex_colors[0, :3], colours[0])
+    assert np.array_equal(mesh.vertex_colors[-1, :3], colours[1])
     path = tmp_path / "e.ply"
     export_ellipsoids(path, objs, colours)
-    back = trimesh.load(path, process=False)
+    back = trimesh.load(path, process=False)  # our PLY writer, read by trimesh
     assert len(back.vertices) == len(mesh.vertices) and len(back.faces) == len(mesh.faces)
+    assert np.allclose(back.vertices, mesh.vertices, atol=1e-6)
+    assert np.array_equal(back.faces, mesh.faces)
+    assert np.array_equal(back.visual.vertex_colors, mesh.vertex_colors)
+    assert back.is_watertight and back.is_winding_consistent and back.volume > 0  # closed, faces point outward
+    glb = tmp_path / "e.glb"  # other formats go through trimesh
+    export_ellipsoids(glb, objs, colours)
+    assert len(trimesh.load(glb, force="mesh", process=False).vertices) == len(mesh.vertices)
+
+
+def test_icosphere_is_trimesh_icosphere():
+    for k in (0, 1, 3):
+        v, f = unit_icosphere(k)
+        ref = trimesh.creation.icosphere(subdivisions=k)
+        assert v.shape == ref.vertices.shape and f.shape == ref.faces.shape
+        assert np.allclose(np.linalg.norm(v, axis=1), 1.0)
+        assert cKDTree(ref.vertices).query(v)[0].max() < 1e-12  # the same vertices
+        tri = trimesh.Trimesh(v, f, process=False)
+        assert tri.is_watertight and tri.is_winding_consistent and tri.volume > 0

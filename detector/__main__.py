@@ -52,7 +52,8 @@ def _detect(args: argparse.Namespace) -> int:
 
 def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None,
                         scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
-    """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``, ``sigma``)."""
+    """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``,
+    ``sigma``)."""
     from .dataset import read_ellipse_coco
     from .image_io import read_image_rgb
     from .records import prediction_to_coco
@@ -76,7 +77,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     det = EllipseDetector.load(args.weights, args.device)
     results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh, args.scale, args.fruit_px)
     atomic_write_json(args.out, results)
-    print(f"{len(results)} predictions -> {args.out}  (score with: python -m eval metrics --gt {args.set} --pred {args.out})")
+    print(f"{len(results)} predictions -> {args.out}  "
+          f"(score with: python -m eval metrics --gt {args.set} --pred {args.out})")
     return 0
 
 
@@ -97,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, help="weights .safetensors to write (its .json beside it)")
     x.add_argument("--fp16", action="store_true", help="store floating-point tensors as float16")
     for p in (d, e):
-        p.add_argument("--weights", default=None, help="weights .safetensors (its .json beside it); default: shipped fruit weights")
+        p.add_argument("--weights", default=None,
+                       help="weights .safetensors (its .json beside it); default: shipped fruit weights")
         p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
         p.add_argument("--batch-size", type=positive_int, default=8,
                        help="images (or tiles of a large image) per forward pass (default 8; lower it to save memory)")

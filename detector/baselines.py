@@ -221,7 +221,8 @@ class MaskRCNNEllipseBaseline(nn.Module):
         roi = config.box_roi_size
         self.mask_rcnn = MaskRCNN(
             backbone, num_classes=None,
-            min_size=max(1, config.image_size), max_size=max(1, config.image_size), image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
+            min_size=max(1, config.image_size), max_size=max(1, config.image_size),
+            image_mean=IMAGE_MEAN, image_std=IMAGE_STD,
             box_roi_pool=FixedScaleRoIAlign(names, roi, 2, backbone_strides(config)),
             box_head=TwoMLPHead(ch * roi * roi, config.representation_size),
             box_predictor=FastRCNNPredictor(config.representation_size, config.num_classes),

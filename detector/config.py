@@ -112,7 +112,8 @@ class ModelConfig:
     # regression strategies of Fig. 7 ((a)-(e); the defaults are the paper's (e)):
     feature_region: str = "extended_square"  # or "resized_box": RoIAlign over the box itself, resized to a square (a)
     angle_rectification: bool = True  # rho of Eq. 10 in the loss; False: the plain difference (a, b)
-    visibility_scale: bool = True  # the six offsets of Eq. 7; False: the five of Eq. 6 (delta_s fixed at 0, s = 1) (a-d)
+    # the six offsets of Eq. 7; False: the five of Eq. 6 (delta_s fixed at 0, s = 1) (a-d)
+    visibility_scale: bool = True
     ellipse_loss_weight: float = 1.0
     occlusion_loss_weight: float = 1.0
     # inference
@@ -131,7 +132,8 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        return {k: (list(map(list, v)) if k == "anchor_sizes" else list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+        return {k: (list(map(list, v)) if k == "anchor_sizes" else list(v) if isinstance(v, tuple) else v)
+                for k, v in d.items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":

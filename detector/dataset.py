@@ -1,7 +1,8 @@
 """Reader of the 2D training / test sets: COCO JSON plus one ``ellipse`` per annotation.
 
 Format (DESIGN.md): ``images`` (``id``, ``file_name`` relative to the folder of
-the annotations file, or to its ``images/`` subfolder as in ``../shared/data/real``, ``width``, ``height``), ``annotations`` (``image_id``,
+the annotations file, or to its ``images/`` subfolder as in ``../shared/data/real``, ``width``,
+``height``), ``annotations`` (``image_id``,
 ``bbox`` = the *visible* part ``[x, y, w, h]``, ``ellipse`` = the whole object
 ``[cx, cy, a, b, theta]``, optional ``visibility`` r_o and ``segmentation``
 = the visible mask as COCO RLE, compressed or not, or polygons), ``categories``.
@@ -168,7 +169,8 @@ class EllipseDetectionDataset(torch.utils.data.Dataset):
             img = read_image_rgb(rec.path)
             if img.shape[:2] != (rec.height, rec.width):
                 raise InputError(str(self.annotations_path), f"images[{i}]", "width/height",
-                                 f"{rec.file_name} is {img.shape[1]}x{img.shape[0]}, the file says {rec.width}x{rec.height}")
+                                 f"{rec.file_name} is {img.shape[1]}x{img.shape[0]}, "
+                                 f"the file says {rec.width}x{rec.height}")
             if self.cache_images:
                 self._cache[i] = img
         return img

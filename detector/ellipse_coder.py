@@ -19,7 +19,8 @@ inside the ellipse's bounding box; for a loose proposal it may exceed 1, which E
 Then ``Q_l / s = E_l`` and the offsets are those of Eq. 6 taken against a square of side
 ``E_l``: ``delta_x = (E_x - Q_x) / E_l`` is bounded by the ellipse's own size however small the
 visible part, and ``delta_a = log(E_a / sqrt(E_a^2 + E_b^2))`` lies in ``[-log(sqrt 2), 0)``
-(``delta_b`` depends only on the axis ratio). Eq. 6 (``use_scale=False``, five offsets) drops ``s`` and diverges as ``Q_l -> 0``.
+(``delta_b`` depends only on the axis ratio). Eq. 6 (``use_scale=False``, five offsets) drops ``s`` and
+diverges as ``Q_l -> 0``.
 """
 from __future__ import annotations
 

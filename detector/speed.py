@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     photos = [read_image_rgb(p) for p in paths]
     print(f"weights {det.weights_path}; {torch.get_num_threads()} threads; photos from {args.images}")
-    print("| size | auto: s/image | scale chosen | fixed scale 1: s/image | tiles at scale 1 | detections (score >= 0.5) |")
+    print("| size | auto: s/image | scale chosen | fixed scale 1: s/image | tiles at scale 1 "
+          "| detections (score >= 0.5) |")
     print("|---|---|---|---|---|---|")
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.lower().split("x"))

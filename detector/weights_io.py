@@ -73,7 +73,8 @@ def read_weights_config(path: str | Path) -> tuple[ModelConfig, dict]:
     if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT:
         raise InputError(file, None, "format", f"expected \"{WEIGHTS_FORMAT}\" (not an Ellipse R-CNN weights config)")
     if data.get("version") != WEIGHTS_VERSION:
-        raise InputError(file, None, "version", f"unsupported version {data.get('version')!r} (expected {WEIGHTS_VERSION})")
+        raise InputError(file, None, "version",
+                         f"unsupported version {data.get('version')!r} (expected {WEIGHTS_VERSION})")
     if not isinstance(data.get("model"), dict):
         raise InputError(file, None, "model", "missing or not an object")
     try:

@@ -13,14 +13,17 @@ COMMANDS = {
     "generate-soe": ("eval.soe", "generate the SOE set (synthetic occluded ellipses)"),
     "generate-fruit": ("eval.fruit_scenes", "generate fruit scenes (SOF analogue, 3D test sets)"),
     "contact-sheet": ("eval.contact_sheet", "draw a grid of samples with their ground-truth ellipses"),
-    "regression-study": ("eval.regression_study", "the regression-strategy study of Fig. 7 ((a)-(e), unoccluded and occluded)"),
+    "regression-study": ("eval.regression_study",
+                         "the regression-strategy study of Fig. 7 ((a)-(e), unoccluded and occluded)"),
     "tables": ("eval.tables", "train, evaluate and tabulate every row of the paper's 2D tables (make tables)"),
     "fddb-table": ("eval.fddb_table", "Table FDDB: three rows x ten folds, trained and rendered beside the paper"),
     "fddb-cv": ("eval.fddb", "FDDB 10-fold cross-validation (train on nine folds, test on the tenth; Table FDDB)"),
     "real-photos": ("eval.real_photos", "run a detector on a split of real photos (ACFR apples, Pear640) and score it"),
-    "calibrate-scores": ("eval.score_calibration", "fit the detector's score calibration (0.5 = best F1) on validation photos"),
+    "calibrate-scores": ("eval.score_calibration",
+                         "fit the detector's score calibration (0.5 = best F1) on validation photos"),
     "rof-table": ("eval.rof_table", "Table ROF (tab:real): real-photos metrics beside the paper's rows"),
-    "fuzz-inputs": ("eval.input_fuzz", "hostile-input fuzzing of localize, detector detect and eval metrics (the exit-2 promise)"),
+    "fuzz-inputs": ("eval.input_fuzz",
+                    "hostile-input fuzzing of localize, detector detect and eval metrics (the exit-2 promise)"),
 }
 
 

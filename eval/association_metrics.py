@@ -20,7 +20,8 @@ def association_precision_recall(result, truth: Mapping[str, np.ndarray]) -> tup
     """``(correct, placed, associable)`` detection counts of a ``LocalizationResult`` (module docstring)."""
     tracks = [[truth[n][k] for n, k in o.detections] for o in result.objects]
     # tracks the pipeline formed but did not report (too few views, failed or implausible fits) were still associated
-    tracks += [[truth[n][k] for n, k in u.detections] for u in result.unlocalized if not u.reason.startswith("no consistent")]
+    tracks += [[truth[n][k] for n, k in u.detections] for u in result.unlocalized
+               if not u.reason.startswith("no consistent")]
     best: dict[int, int] = {}
     labelled = []
     for labels in tracks:

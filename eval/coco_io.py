@@ -138,7 +138,8 @@ class CocoBuilder:
 
     def add_image(self, file_name: str, width: int, height: int, annotations: list[dict], **fields: Any) -> int:
         image_id = len(self.images) + 1
-        self.images.append({"id": image_id, "file_name": file_name, "width": int(width), "height": int(height), **fields})
+        self.images.append({"id": image_id, "file_name": file_name, "width": int(width), "height": int(height),
+                            **fields})
         for ann in annotations:
             self.annotations.append({"id": len(self.annotations) + 1, "image_id": image_id, **ann})
         return image_id

@@ -1,6 +1,7 @@
 """Contact sheet: a grid of dataset samples with their ground truth drawn on.
 
-``python -m eval contact-sheet --set DIR/test/annotations.json --out sheet.png [--n 16] [--cols 4] [--scale 2] [--seed 0]``
+``python -m eval contact-sheet --set DIR/test/annotations.json --out sheet.png [--n 16] [--cols 4] [--scale 2]
+[--seed 0]``
 
 Each tile is one image of the COCO+ellipse set, upscaled ``--scale`` times
 (nearest neighbour), with every annotation's whole ellipse (``ellipse``) in

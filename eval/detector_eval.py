@@ -119,7 +119,8 @@ def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: 
 
 def greedy_match(gt: np.ndarray, pred: np.ndarray, scores: np.ndarray, iou: float,
                  gt_ignore: np.ndarray | None = None) -> list[tuple[int, int]]:
-    """``(pred index, gt index)`` pairs: by decreasing score, each prediction takes the free GT of highest IoU >= ``iou``."""
+    """``(pred index, gt index)`` pairs: by decreasing score, each prediction takes the free GT of highest
+    IoU >= ``iou``."""
     if len(gt) == 0 or len(pred) == 0:
         return []
     m = ellipse_iou_matrix(pred, gt)

@@ -106,15 +106,18 @@ def sample_light(rng: np.random.Generator, mode: str | None = None) -> dict:
     """One scene light (see the module docstring): keys of :class:`SceneLook` from ``mode`` to ``background_gain``."""
     mode = mode or LIGHT_MODES[int(rng.choice(len(LIGHT_MODES), p=LIGHT_MODE_P))]
     if mode == "sun":
-        el, kelvin, direct, ambient, sky = rng.uniform(15, 85), rng.uniform(4000, 6500), rng.uniform(0.75, 1.15), rng.uniform(0.2, 0.4), rng.uniform(0.2, 0.5)
+        el, kelvin, direct, ambient, sky = (rng.uniform(15, 85), rng.uniform(4000, 6500), rng.uniform(0.75, 1.15),
+                                            rng.uniform(0.2, 0.4), rng.uniform(0.2, 0.5))
         amb_color = kelvin_rgb(rng.uniform(8000, 14000))  # blue sky light in the shadows
         gain = rng.uniform(0.95, 1.35)
     elif mode == "shade":
-        el, kelvin, direct, ambient, sky = rng.uniform(30, 90), rng.uniform(7000, 11000), rng.uniform(0.08, 0.25), rng.uniform(0.5, 0.8), rng.uniform(0.2, 0.5)
+        el, kelvin, direct, ambient, sky = (rng.uniform(30, 90), rng.uniform(7000, 11000), rng.uniform(0.08, 0.25),
+                                            rng.uniform(0.5, 0.8), rng.uniform(0.2, 0.5))
         amb_color = kelvin_rgb(kelvin)
         gain = rng.uniform(0.55, 0.9)
     elif mode == "overcast":
-        el, kelvin, direct, ambient, sky = rng.uniform(45, 90), rng.uniform(5500, 7500), rng.uniform(0.1, 0.3), rng.uniform(0.55, 0.85), rng.uniform(0.4, 0.8)
+        el, kelvin, direct, ambient, sky = (rng.uniform(45, 90), rng.uniform(5500, 7500), rng.uniform(0.1, 0.3),
+                                            rng.uniform(0.55, 0.85), rng.uniform(0.4, 0.8))
         amb_color = kelvin_rgb(kelvin)
         gain = rng.uniform(0.8, 1.15)
     else:
@@ -123,8 +126,8 @@ def sample_light(rng: np.random.Generator, mode: str | None = None) -> dict:
     az = rng.uniform(0, 2 * np.pi)
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     sun_color = kelvin_rgb(kelvin)
-    return {"mode": mode, "sun": sun, "sun_rgb": sun_color * direct, "ambient_rgb": amb_color * ambient, "sky": float(sky),
-            "shadows": mode == "sun", "background_gain": gain * (0.6 + 0.4 * sun_color)}
+    return {"mode": mode, "sun": sun, "sun_rgb": sun_color * direct, "ambient_rgb": amb_color * ambient,
+            "sky": float(sky), "shadows": mode == "sun", "background_gain": gain * (0.6 + 0.4 * sun_color)}
 
 
 def _hsv(rng: np.random.Generator, h: tuple, s: tuple, v: tuple) -> np.ndarray:
@@ -138,14 +141,16 @@ def sample_fruit_look(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, 
     if kind == "apple":
         if u < 0.35:  # red, with dark-red streaks or yellow-green patches
             base = _hsv(rng, (0.96, 1.02), (0.55, 0.9), (0.35, 0.75))
-            second = _hsv(rng, (0.97, 1.01), (0.7, 0.95), (0.2, 0.4)) if rng.random() < 0.5 else _hsv(rng, (0.12, 0.2), (0.5, 0.8), (0.5, 0.8))
+            second = (_hsv(rng, (0.97, 1.01), (0.7, 0.95), (0.2, 0.4)) if rng.random() < 0.5
+                      else _hsv(rng, (0.12, 0.2), (0.5, 0.8), (0.5, 0.8)))
             offset = rng.uniform(-0.5, -0.2)
         elif u < 0.6:  # green
             base = _hsv(rng, (0.19, 0.28), (0.4, 0.8), (0.45, 0.85))
             second = _hsv(rng, (0.13, 0.18), (0.5, 0.8), (0.6, 0.9))
         elif u < 0.7:  # yellow
             base = _hsv(rng, (0.11, 0.17), (0.5, 0.85), (0.7, 0.95))
-            second = _hsv(rng, (0.17, 0.22), (0.5, 0.8), (0.6, 0.85)) if rng.random() < 0.6 else _hsv(rng, (0.0, 0.05), (0.5, 0.8), (0.6, 0.85))
+            second = (_hsv(rng, (0.17, 0.22), (0.5, 0.8), (0.6, 0.85)) if rng.random() < 0.6
+                      else _hsv(rng, (0.0, 0.05), (0.5, 0.8), (0.6, 0.85)))
         else:  # red blush on green
             base = _hsv(rng, (0.16, 0.26), (0.4, 0.8), (0.5, 0.85))
             second = _hsv(rng, (0.96, 1.02), (0.5, 0.85), (0.4, 0.75))
@@ -160,13 +165,15 @@ def sample_fruit_look(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, 
             second = _hsv(rng, (0.12, 0.16), (0.5, 0.8), (0.6, 0.9))
     elif kind == "orange":
         base = _hsv(rng, (0.06, 0.09), (0.8, 0.95), (0.75, 0.95))
-        second = _hsv(rng, (0.16, 0.22), (0.6, 0.85), (0.5, 0.8)) if u < 0.15 else _hsv(rng, (0.07, 0.1), (0.8, 0.95), (0.7, 0.9))
+        second = (_hsv(rng, (0.16, 0.22), (0.6, 0.85), (0.5, 0.8)) if u < 0.15
+                  else _hsv(rng, (0.07, 0.1), (0.8, 0.95), (0.7, 0.9)))
     elif kind == "peach":
         base = _hsv(rng, (0.07, 0.11), (0.5, 0.75), (0.8, 0.95))
         second = _hsv(rng, (0.97, 1.02), (0.6, 0.85), (0.55, 0.8))
         mode, offset = 1, rng.uniform(-0.2, 0.3)
     elif kind == "lemon":
-        base = _hsv(rng, (0.13, 0.17), (0.7, 0.9), (0.8, 0.95)) if u < 0.7 else _hsv(rng, (0.17, 0.22), (0.6, 0.85), (0.6, 0.85))
+        base = (_hsv(rng, (0.13, 0.17), (0.7, 0.9), (0.8, 0.95)) if u < 0.7
+                else _hsv(rng, (0.17, 0.22), (0.6, 0.85), (0.6, 0.85)))
         second = _hsv(rng, (0.16, 0.2), (0.7, 0.9), (0.7, 0.9))
     elif kind == "mango":
         base = _hsv(rng, (0.2, 0.3), (0.55, 0.85), (0.45, 0.7))
@@ -193,7 +200,8 @@ def sample_leaf_colors(rng: np.random.Generator, m: int) -> np.ndarray:
     return out
 
 
-def sample_look(rng: np.random.Generator, kinds: list[str], mode: str | None = None, real_root: str | None = None) -> tuple[SceneLook, np.ndarray]:
+def sample_look(rng: np.random.Generator, kinds: list[str], mode: str | None = None,
+                real_root: str | None = None) -> tuple[SceneLook, np.ndarray]:
     """The scene's :class:`SceneLook` and the fruit colours ``(N, 2, 3)`` RGB (base, second)."""
     n = len(kinds)
     light = sample_light(rng, mode)
@@ -225,8 +233,10 @@ def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def extra_leaves(rng: np.random.Generator, centers: np.ndarray, bound: np.ndarray, radius: float, poses: list[np.ndarray]) -> tuple[np.ndarray, ...]:
-    """More leaves around the cluster and leaves in front toward the cameras: ``(centers, e1, e2, half_length, half_width)``."""
+def extra_leaves(rng: np.random.Generator, centers: np.ndarray, bound: np.ndarray, radius: float,
+                 poses: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """More leaves around the cluster and leaves in front toward the cameras:
+    ``(centers, e1, e2, half_length, half_width)``."""
     pts, normals = [], []
     zone = radius + 0.07
     m = int(rng.integers(EXTRA_LEAVES[0], EXTRA_LEAVES[1] + 1))
@@ -264,7 +274,8 @@ def extra_leaves(rng: np.random.Generator, centers: np.ndarray, bound: np.ndarra
     return pts, e1, e2, half_length, half_width
 
 
-def randomize_cluster(cluster, poses: list[np.ndarray], rng: np.random.Generator, real_root: str | None = None, mode: str | None = None):
+def randomize_cluster(cluster, poses: list[np.ndarray], rng: np.random.Generator, real_root: str | None = None,
+                      mode: str | None = None):
     """The cluster (an :class:`eval.fruit_scenes.FruitCluster`) with extra leaves and a randomised look (``.dr``).
 
     Fruit, branches, stems and the cameras ``poses`` are kept; ``mode`` forces a light mode.
@@ -273,7 +284,8 @@ def randomize_cluster(cluster, poses: list[np.ndarray], rng: np.random.Generator
     bound = p.radii.max(axis=1)
     lc, e1, e2, hl, hw = extra_leaves(rng, p.centers, bound, cluster.radius, poses)
     prims = Primitives(p.centers, p.radii, p.rotations,
-                       np.concatenate([p.leaf_centers, lc]), np.concatenate([p.leaf_e1, e1]), np.concatenate([p.leaf_e2, e2]),
+                       np.concatenate([p.leaf_centers, lc]), np.concatenate([p.leaf_e1, e1]),
+                       np.concatenate([p.leaf_e2, e2]),
                        np.concatenate([p.leaf_half_length, hl]), np.concatenate([p.leaf_half_width, hw]),
                        p.capsule_p0, p.capsule_p1, p.capsule_radius)
     look, fruit_colors = sample_look(rng, cluster.kinds, mode, real_root)
@@ -284,12 +296,13 @@ def randomize_cluster(cluster, poses: list[np.ndarray], rng: np.random.Generator
         + [hsv_color(rng.uniform(0.08, 0.25), rng.uniform(0.3, 0.7), rng.uniform(0.25, 0.55)) for _ in range(n_fruit)]
     ).reshape(-1, 3)
     return dataclasses.replace(cluster, prims=prims, light=look.sun, fruit_colors=fruit_colors,
-                               leaf_colors=sample_leaf_colors(rng, len(prims.leaf_centers)), capsule_colors=capsule_colors, dr=look)
+                               leaf_colors=sample_leaf_colors(rng, len(prims.leaf_centers)),
+                               capsule_colors=capsule_colors, dr=look)
 
 
 # ---------------------------------------------------------------------------------------------- real backgrounds
-def pick_free_patch(rng: np.random.Generator, boxes: np.ndarray, width: int, height: int, min_side: float, max_side: float,
-                    tries: int = 6, margin: float = 2.0) -> tuple[int, int, int] | None:
+def pick_free_patch(rng: np.random.Generator, boxes: np.ndarray, width: int, height: int, min_side: float,
+                    max_side: float, tries: int = 6, margin: float = 2.0) -> tuple[int, int, int] | None:
     """A square ``(x, y, side)`` (integer pixels, inside the image) that overlaps no box, or None.
 
     ``boxes`` (K, 4) are COCO ``[x, y, w, h]``; each is grown by ``margin`` pixels and
@@ -359,8 +372,8 @@ class RealPatchBank:
             images = self.sets[int(rng.integers(len(self.sets)))]
             im = images[int(rng.integers(len(images)))]
             short = min(im.width, im.height)
-            found = pick_free_patch(rng, im.boxes, im.width, im.height, REAL_PATCH_FRACTION[0] * short, REAL_PATCH_FRACTION[1] * short,
-                                    margin=REAL_BOX_MARGIN * short)
+            found = pick_free_patch(rng, im.boxes, im.width, im.height, REAL_PATCH_FRACTION[0] * short,
+                                    REAL_PATCH_FRACTION[1] * short, margin=REAL_BOX_MARGIN * short)
             if found is None:
                 continue
             x, y, side = found
@@ -409,7 +422,8 @@ def background(rng: np.random.Generator, look: SceneLook, height: int, width: in
 
 
 # ---------------------------------------------------------------------------------------------- shading
-def shade_scene(cluster, hits, rng: np.random.Generator, scale: float = 1.0, prims: Primitives | None = None) -> np.ndarray:
+def shade_scene(cluster, hits, rng: np.random.Generator, scale: float = 1.0,
+                prims: Primitives | None = None) -> np.ndarray:
     """Colour image (H, W, 3) float in [0, 1] of a domain-randomised cluster (``cluster.dr``) from its render buffers.
 
     Ambient (sky-weighted) + direct light (zero where a shadow ray toward the sun
@@ -443,7 +457,8 @@ def shade_scene(cluster, hits, rng: np.random.Generator, scale: float = 1.0, pri
         i = hits.index[sel]
         q = hits.local[sel]
         pat = cluster.fruit_pattern[i]
-        blotch = np.sin(np.einsum("pkj,pj->pk", pat[:, :, :3] * look.fruit_freq[i, None, None], q) + pat[:, :, 3]).mean(axis=1)
+        blotch = np.sin(np.einsum("pkj,pj->pk", pat[:, :, :3] * look.fruit_freq[i, None, None], q)
+                        + pat[:, :, 3]).mean(axis=1)
         z = look.fruit_amp[i] * blotch + look.fruit_offset[i]
         fm = look.fruit_mode[i]
         z = np.where(fm == 1, z + 0.6 * np.einsum("pj,pj->p", q, look.blush_dir[i]), z)

@@ -1,7 +1,8 @@
 """Table FDDB (``tab:fddb``) and its figure from the cross-validation runs of :mod:`eval.fddb_table`.
 
 Reads ``RESULTS/PROFILE/fddb/ROW/folds/fold-XX/metrics.json`` and ``cv_config.json`` (and
-``RUNS/PROFILE/fddb/ROW/folds/fold-XX/predictions.json`` for the figure), writes ``RESULTS/PROFILE/fddb/table.md``, ``table.json`` and ``figure.png``:
+``RUNS/PROFILE/fddb/ROW/folds/fold-XX/predictions.json`` for the figure), writes
+``RESULTS/PROFILE/fddb/table.md``, ``table.json`` and ``figure.png``:
 
 * the paper's layout: one row per method and metric (AP^Theta_star, MR^Theta_star), columns
   F-1..F-10 and the average, each of our rows with the paper's row under it;
@@ -35,7 +36,8 @@ METRIC_NAMES = {"AP_theta_star": "AP<sup>Θ</sup><sub>★</sub>", "MR_theta_star
 #: The paper's claim for R on FDDB (Sec. V-C): AP^Theta_star +5.5, MR^Theta_star -4.6 on average.
 PAPER_R_GAIN = {"AP_theta_star": 5.5, "MR_theta_star": -4.6}
 GT_COLOR = (40, 220, 40)
-PRED_COLORS = {"mask_rcnn_plus": (255, 140, 0), "ellipse_rcnn_minus": (230, 60, 230), "ellipse_rcnn_minus_r": (230, 30, 30)}
+PRED_COLORS = {"mask_rcnn_plus": (255, 140, 0), "ellipse_rcnn_minus": (230, 60, 230),
+               "ellipse_rcnn_minus_r": (230, 30, 30)}
 
 
 def _fmt(v) -> str:
@@ -67,7 +69,8 @@ def budget_line(results: Path, profile: str, key: str) -> str | None:
     c = json.loads(p.read_text(encoding="utf-8"))
     init = f"backbone and RPN from `{c['init_weights']}`" if c.get("init_weights") else "random init"
     return (f"{c['max_iters']} iterations of batch {c['batch_size']} per fold ({c['optimizer']}, lr {c['lr']:g}), "
-            f"images {c['model']['image_size']} px (longer side), {init}, rotations up to {c['max_rotation_deg']:g} deg")
+            f"images {c['model']['image_size']} px (longer side), {init}, "
+            f"rotations up to {c['max_rotation_deg']:g} deg")
 
 
 def build_table(results: Path, profile: str) -> dict:

@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         keys = [k.strip() for k in args.rows.split(",") if k.strip()]
         bad = [k for k in keys if k not in FDDB_ROWS]
         if bad or not keys:
-            raise InputError("command line", "--rows", None, f"rows of Table FDDB are {', '.join(FDDB_ROWS)}, got {args.rows!r}")
+            raise InputError("command line", "--rows", None,
+                             f"rows of Table FDDB are {', '.join(FDDB_ROWS)}, got {args.rows!r}")
         folds = parse_folds(args.folds)
         if args.command in ("train", "all"):
             train_rows(args.fddb, args.runs, args.results, args.profile, keys, folds, args.device, args.progress)

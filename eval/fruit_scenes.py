@@ -44,8 +44,8 @@ Parameter choices (the paper's SOF set was rendered in Unreal Engine; these are 
   interpenetration); a primary kind per cluster (75 % of its fruit; the rest random).
   Near-round fruit get a uniformly random rotation; elongated fruit hang with
   the long axis within 75 deg of vertical, random spin about it.
-- **Occluders** (default look; more with ``--domain-randomize``): 25-60 leaves (half-length 3.5-6.5 cm, half-width 0.4-0.55 of it,
-  random orientation, centres within the cluster radius + 7 cm and outside every
+- **Occluders** (default look; more with ``--domain-randomize``): 25-60 leaves (half-length 3.5-6.5 cm,
+  half-width 0.4-0.55 of it, random orientation, centres within the cluster radius + 7 cm and outside every
   fruit's bounding sphere), 1-3 branches (capsules, radius 0.6-1.5 cm, 30-80 cm
   long, through the upper part of the cluster, clear of every fruit) and one
   stem per fruit (radius 2-3 mm, 1.5-3.5 cm above the fruit).
@@ -185,7 +185,8 @@ def _segment_point_distance(p0: np.ndarray, p1: np.ndarray, pts: np.ndarray) -> 
     return np.linalg.norm(pts - (p0 + s[:, None] * d), axis=1)
 
 
-def sample_cluster(rng: np.random.Generator, n_min: int = 6, n_max: int = 20, primary: str | None = None) -> FruitCluster:
+def sample_cluster(rng: np.random.Generator, n_min: int = 6, n_max: int = 20,
+                   primary: str | None = None) -> FruitCluster:
     """A random fruit cluster with its leaves, branches and stems (see the module docstring)."""
     n = int(rng.integers(n_min, n_max + 1))
     primary = primary or KINDS[int(rng.integers(len(KINDS)))]
@@ -242,7 +243,8 @@ def sample_cluster(rng: np.random.Generator, n_min: int = 6, n_max: int = 20, pr
     p0s, p1s, crs = [], [], []
     for _ in range(int(rng.integers(1, 4))):
         for _attempt in range(30):
-            through = np.array([rng.uniform(-1, 1) * radius, rng.uniform(-1, 1) * radius, rng.uniform(0.3, 1.1) * radius])
+            through = np.array([rng.uniform(-1, 1) * radius, rng.uniform(-1, 1) * radius,
+                                rng.uniform(0.3, 1.1) * radius])
             d = _unit(rng)
             d[2] *= 0.5
             d /= np.linalg.norm(d)
@@ -282,7 +284,8 @@ def sample_cluster(rng: np.random.Generator, n_min: int = 6, n_max: int = 20, pr
         fruit_colors[i, 1] = hsv_color(h1 + dh, s1 + rng.normal(0, 0.06), v1 + rng.normal(0, 0.06))
     pattern = np.concatenate([_unit(rng, 3 * n).reshape(n, 3, 3) * rng.uniform(1.5, 4.0, (n, 3, 1)),
                               rng.uniform(0, 2 * np.pi, (n, 3, 1))], axis=2)
-    leaf_colors = np.stack([hsv_color(rng.uniform(0.22, 0.33), rng.uniform(0.5, 0.9), rng.uniform(0.3, 0.65)) for _ in range(m)]).reshape(-1, 3)
+    leaf_colors = np.stack([hsv_color(rng.uniform(0.22, 0.33), rng.uniform(0.5, 0.9), rng.uniform(0.3, 0.65))
+                            for _ in range(m)]).reshape(-1, 3)
     capsule_colors = np.stack(
         [hsv_color(rng.uniform(0.05, 0.09), rng.uniform(0.4, 0.65), rng.uniform(0.25, 0.45)) for _ in range(n_branch)]
         + [hsv_color(rng.uniform(0.1, 0.22), rng.uniform(0.4, 0.7), rng.uniform(0.3, 0.5)) for _ in range(n)]
@@ -297,7 +300,8 @@ def intrinsics(focal: float, size: int = IMAGE_SIZE) -> np.ndarray:
     return np.array([[focal, 0.0, c], [0.0, focal, c], [0.0, 0.0, 1.0]])
 
 
-def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int, arc_deg: tuple[float, float] | None = None,
+def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int,
+                   arc_deg: tuple[float, float] | None = None,
                    image_size: int = IMAGE_SIZE) -> tuple[np.ndarray, list[np.ndarray]]:
     """``K`` (3x3) and ``n_views`` camera_to_world poses around the cluster (see the module docstring).
 
@@ -330,7 +334,8 @@ def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int
     return intrinsics(focal * (image_size / IMAGE_SIZE), image_size), poses
 
 
-def shade(cluster: FruitCluster, hits, background: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+def shade(cluster: FruitCluster, hits, background: np.ndarray, rng: np.random.Generator,
+          scale: float = 1.0) -> np.ndarray:
     """Colour image (H, W, 3) float in [0, 1] from the render buffers: Lambertian + texture, over ``background``.
 
     ``scale`` (image size / 128) scales the final blur's sigma (pixels); noise grids
@@ -425,7 +430,8 @@ class RenderOptions:
 
 
 def _scene(seed: int, split: str, index: int, n_min: int, n_max: int, n_views: int, opts: RenderOptions,
-           primary: str | None = None, arc_deg: tuple[float, float] | None = None) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+           primary: str | None = None,
+           arc_deg: tuple[float, float] | None = None) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
     """Cluster, K and poses of one scene; the geometry does not depend on ``opts`` (DR only adds leaves)."""
     rng = _scene_rng(seed, split, index, 0)
     cluster = sample_cluster(rng, n_min, n_max, primary=primary)
@@ -461,8 +467,8 @@ def _pool_map(fn, tasks: list, workers: int, desc: str):
         yield from tqdm(pool.imap(fn, tasks, chunksize=1), total=len(tasks), desc=desc, unit="scene", file=sys.stderr)
 
 
-def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int, views_per_scene: int = 4, workers: int = 1,
-                      opts: RenderOptions = RenderOptions()) -> dict:
+def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int, views_per_scene: int = 4,
+                      workers: int = 1, opts: RenderOptions = RenderOptions()) -> dict:
     """Render ``n_images`` views (``views_per_scene`` per scene) into ``out_dir`` as a COCO+ellipse set."""
     out_dir = Path(out_dir)
     size = opts.image_size
@@ -480,19 +486,22 @@ def generate_2d_split(out_dir: str | Path, split: str, n_images: int, seed: int,
             coco.add_image(rec["file_name"], size, size, anns, scene=rec["scene"], view=rec["view"])
             views.append(rec)
         scenes.append({"scene": len(scenes), "ellipsoids": result["gt"]["ellipsoids"], "views": views})
-    atomic_write_json(out_dir / "scenes.json", {"units": "m", "width": size, "height": size, "scenes": scenes}, indent=None)
+    atomic_write_json(out_dir / "scenes.json", {"units": "m", "width": size, "height": size, "scenes": scenes},
+                      indent=None)
     coco.write(out_dir / "annotations.json")
     return coco.to_dict()
 
 
 def _look_suffix(opts: RenderOptions) -> str:
     """Dataset-description suffix: empty for the default 128-px look (so its files stay as they were)."""
-    parts = ([f"{opts.image_size} px"] if opts.image_size != IMAGE_SIZE else []) + (["domain-randomised"] if opts.domain_randomize else [])
+    parts = (([f"{opts.image_size} px"] if opts.image_size != IMAGE_SIZE else [])
+             + (["domain-randomised"] if opts.domain_randomize else []))
     return "".join(f", {p}" for p in parts)
 
 
 # ---------------------------------------------------------------------------------------------- 3D sets
-def _setting_scene(seed: int, index: int, n_views: int, opts: RenderOptions = RenderOptions()) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+def _setting_scene(seed: int, index: int, n_views: int,
+                   opts: RenderOptions = RenderOptions()) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
     """Cluster, K and ``n_views`` poses of 3D setting ``index`` (primary kind cycles through KINDS)."""
     return _scene(seed, "3d", index, 8, 20, n_views, opts, primary=KINDS[index % len(KINDS)], arc_deg=(120.0, 8.0))
 
@@ -531,7 +540,8 @@ def _render_3d_setting(task: tuple) -> dict:
     return result
 
 
-def write_example_scene(out_dir: str | Path, seed: int, index: int = 0, n_views: int = 4, opts: RenderOptions = RenderOptions()) -> None:
+def write_example_scene(out_dir: str | Path, seed: int, index: int = 0, n_views: int = 4,
+                        opts: RenderOptions = RenderOptions()) -> None:
     """One scene folder (``view_000.png``..., ``poses.json``, ``gt.json``) of 3D setting ``index`` in ``out_dir``."""
     out_dir = Path(out_dir)
     _render_3d_setting((str(out_dir.parent), seed, index, {out_dir.name: n_views}, True, opts))
@@ -543,11 +553,13 @@ def generate_3d_sets(out_dir: str | Path, n_settings: int, view_counts: dict[str
     out_dir = Path(out_dir)
     size = opts.image_size
     tasks = [(str(out_dir), seed, i, view_counts, False, opts) for i in range(n_settings)]
-    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}{_look_suffix(opts)}") for folder, n in view_counts.items()}
+    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}{_look_suffix(opts)}")
+             for folder, n in view_counts.items()}
     for result in _pool_map(_render_3d_setting, tasks, workers, "fruit 3D"):
         for folder, records in result.items():
             for rec in records:
-                cocos[folder].add_image(rec["file_name"], size, size, rec["annotations"], scene=rec["scene"], view=rec["view"])
+                cocos[folder].add_image(rec["file_name"], size, size, rec["annotations"], scene=rec["scene"],
+                                        view=rec["view"])
     for folder, coco in cocos.items():
         coco.write(out_dir / folder / "annotations.json")
 
@@ -566,12 +578,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only-3d", action="store_true",
                    help="write only the 3D sets (same as --train-images 0 --test-images 0 --val-images 0)")
     p.add_argument("--image-size", type=int, default=IMAGE_SIZE,
-                   help="render N x N pixels (focal length x N/128, principal point (N-1)/2: the same scenes and cameras at every size)")
+                   help="render N x N pixels (focal length x N/128, principal point (N-1)/2: the same scenes and "
+                        "cameras at every size)")
     p.add_argument("--domain-randomize", action="store_true",
                    help="randomised look for training: fruit colours and textures, sun/shade/overcast light with cast "
                         "shadows, real-photo backgrounds, denser foliage (see eval/domain_randomization.py)")
     p.add_argument("--real-root", default=None,
-                   help=f"real-photo folder for --domain-randomize backgrounds (train splits only; default {dr.DEFAULT_REAL_ROOT})")
+                   help="real-photo folder for --domain-randomize backgrounds "
+                        f"(train splits only; default {dr.DEFAULT_REAL_ROOT})")
     p.add_argument("--seed", type=int, default=0, help="random seed of the whole set (default 0)")
     p.add_argument("--workers", type=int, default=1, help="processes rendering in parallel (default 1)")
     p.add_argument("--example-scene", type=int, metavar="N_VIEWS", default=0,
@@ -593,7 +607,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.only_3d:
         args.train_images = args.test_images = args.val_images = 0
     if args.train_images:
-        generate_2d_split(out / "train", "train", args.train_images, args.seed, args.views_per_scene, args.workers, opts)
+        generate_2d_split(out / "train", "train", args.train_images, args.seed, args.views_per_scene, args.workers,
+                          opts)
     if args.test_images:
         generate_2d_split(out / "test", "test", args.test_images, args.seed, args.views_per_scene, args.workers, opts)
     if args.val_images:

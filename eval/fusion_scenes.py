@@ -20,12 +20,14 @@ import numpy as np
 from quadric_slam.camera import Camera, look_at
 from quadric_slam.ellipse import normalize_ellipses
 from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
-from quadric_slam.scene_io import Detection, EllipsoidRecord, atomic_write_bytes, save_detections, save_ellipsoids, save_poses
+from quadric_slam.scene_io import (Detection, EllipsoidRecord, atomic_write_bytes, save_detections, save_ellipsoids,
+                                   save_poses)
 
 
 @dataclass
 class SyntheticScene:
-    """Cameras (image name -> Camera), ground truth, and per-view detections with their true object index (-1: false)."""
+    """Cameras (image name -> Camera), ground truth, and per-view detections with their true object index
+    (-1: false)."""
 
     cameras: dict[str, Camera]
     ellipsoids: list[Ellipsoid]
@@ -37,7 +39,8 @@ class SyntheticScene:
         out = {}
         for name, e in self.ellipses.items():
             t = self.truth[name]
-            out[name] = [Detection(ellipse=e[k], score=1.0, object_id=int(t[k]) if with_object_id and t[k] >= 0 else None)
+            out[name] = [Detection(ellipse=e[k], score=1.0,
+                                   object_id=int(t[k]) if with_object_id and t[k] >= 0 else None)
                          for k in range(len(e))]
         return out
 
@@ -66,7 +69,8 @@ def random_cluster(rng: np.random.Generator, n_objects: int, radius_range=(0.02,
     while len(objs) < n_objects:
         r_mean = rng.uniform(*radius_range)
         aspect = rng.uniform(1.0, max_aspect)
-        radii = r_mean * np.array([aspect ** (2 / 3), aspect ** (-1 / 3), aspect ** (-1 / 3)]) * rng.uniform(0.95, 1.05, 3)
+        radii = (r_mean * np.array([aspect ** (2 / 3), aspect ** (-1 / 3), aspect ** (-1 / 3)])
+                 * rng.uniform(0.95, 1.05, 3))
         bound = radii.max()
         for _ in range(200):
             if not objs:
@@ -87,8 +91,9 @@ def random_cluster(rng: np.random.Generator, n_objects: int, radius_range=(0.02,
     return [Ellipsoid(o.center - shift, o.radii, o.rotation) for o in objs]
 
 
-def ring_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views: int, width: int = 320, height: int = 240,
-                 distance_range=(0.3, 1.5), hfov_deg: float = 60.0, elevation_deg=(-20.0, 50.0)) -> dict[str, Camera]:
+def ring_cameras(rng: np.random.Generator, ellipsoids: list[Ellipsoid], n_views: int, width: int = 320,
+                 height: int = 240, distance_range=(0.3, 1.5), hfov_deg: float = 60.0,
+                 elevation_deg=(-20.0, 50.0)) -> dict[str, Camera]:
     """``n_views`` cameras around the cluster (azimuths spread evenly with jitter), 0.3-1.5 m beyond its edge."""
     centers = np.stack([e.center for e in ellipsoids])
     extent = float(np.max(np.linalg.norm(centers, axis=1) + np.stack([e.radii.max() for e in ellipsoids])))

@@ -172,8 +172,8 @@ def metrics_case(gt_text: str, pred_text: str, work: Path, target: str, rng: ran
     text, what = mutate_json_text(texts[target], rng)
     texts[target] = text
     for name, t in texts.items():
-        (work / f"{name}.json").write_bytes(t.encode("latin-1" if what == "non-UTF-8 byte" and name == target else "utf-8",
-                                                     "strict"))
+        encoding = "latin-1" if what == "non-UTF-8 byte" and name == target else "utf-8"
+        (work / f"{name}.json").write_bytes(t.encode(encoding, "strict"))
     out = work / "metrics_out"
     shutil.rmtree(out, ignore_errors=True)
     code, err = run_in_process(main, ["--gt", str(work / "gt.json"), "--pred", str(work / "pred.json"),
@@ -207,7 +207,8 @@ def detect_case(images: Path, weights: Path, work: Path, target: str, rng: rando
 
 def _example_scene(folder: Path) -> Path:
     """A small scene with exact detections (3 views around 5 objects, 160 x 120 grey images) for the
-    localize and detect cases: :func:`eval.fusion_scenes.make_scene` written by :func:`eval.fusion_scenes.write_scene`."""
+    localize and detect cases: :func:`eval.fusion_scenes.make_scene` written by
+    :func:`eval.fusion_scenes.write_scene`."""
     from eval.fusion_scenes import make_scene, write_scene
 
     return write_scene(make_scene(0, n_objects=5, n_views=3, width=160, height=120), folder, images="blank")
@@ -252,10 +253,12 @@ def run_campaign(cases: int, seed: int = 0, commands: tuple[str, ...] = ("locali
                 plan += [(f"localize {target}", lambda t=target: localize_case(scene, work, t, rng))] * cases
         if "metrics" in commands:
             for target in ("gt", "pred"):
-                plan += [(f"eval metrics {target}.json", lambda t=target: metrics_case(gt_text, pred_text, work, t, rng))] * cases
+                plan += [(f"eval metrics {target}.json",
+                          lambda t=target: metrics_case(gt_text, pred_text, work, t, rng))] * cases
         if "detect" in commands:  # images are the localize cases' format too: fewer here (each loads the model)
             for target, n in (("config", cases), ("view_001.png", max(1, cases // 10))):
-                plan += [(f"detector detect {target}", lambda t=target: detect_case(scene, DEFAULT_WEIGHTS, work, t, rng))] * n
+                plan += [(f"detector detect {target}",
+                          lambda t=target: detect_case(scene, DEFAULT_WEIGHTS, work, t, rng))] * n
         for k, (fmt, case) in enumerate(plan):
             results.setdefault(fmt, []).append(case())
             if progress and (k + 1) % 50 == 0:
@@ -265,7 +268,8 @@ def run_campaign(cases: int, seed: int = 0, commands: tuple[str, ...] = ("locali
 
 def summary_markdown(results: dict[str, list[Outcome]]) -> str:
     """The table: per format, cases run, exit 0, exit 2 (one line), promise broken; then the broken cases."""
-    lines = ["| input mutated | cases | exit 0 (still valid) | exit 2, one line | promise broken |", "|---|---|---|---|---|"]
+    lines = ["| input mutated | cases | exit 0 (still valid) | exit 2, one line | promise broken |",
+             "|---|---|---|---|---|"]
     broken = []
     for fmt, outs in results.items():
         bad = [o for o in outs if not o.ok]
@@ -279,7 +283,8 @@ def summary_markdown(results: dict[str, list[Outcome]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval fuzz-inputs", description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=200, help="mutations per input format (default 200; detect's images: a tenth)")
+    ap.add_argument("--cases", type=int, default=200,
+                    help="mutations per input format (default 200; detect's images: a tenth)")
     ap.add_argument("--seed", type=int, default=0, help="random seed of the mutations (default 0)")
     ap.add_argument("--commands", default="localize,metrics,detect", help="comma-separated subset")
     ap.add_argument("--out", help="also write the table (Markdown) here")

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from detector.coco_format import EllipseCocoSet, ellipse_value, parse_ellipse_coco, read_ellipse_coco_set, read_json_file
+from detector.coco_format import (EllipseCocoSet, ellipse_value, parse_ellipse_coco, read_ellipse_coco_set,
+                                  read_json_file)
 from quadric_slam.detection_metrics import ImageDetections, Similarity, detection_metrics, threshold_range
 from quadric_slam.errors import InputError
 from quadric_slam.json_fields import json_id
@@ -156,8 +157,8 @@ def parse_predictions(data, gt: GroundTruthSet, source: str = "PRED.json") -> Pr
             iid = json_id(p["image_id"], source, entry, "image_id")
             if iid not in known:
                 raise InputError(source, entry, "image_id", f"unknown image id {iid!r} (not in {gt.source})")
-            rows.append((iid, ellipse_value(p["ellipse"], source, entry), json_number(p["score"], source, entry, "score"),
-                         _category_index(gt, p, source, entry)))
+            rows.append((iid, ellipse_value(p["ellipse"], source, entry),
+                         json_number(p["score"], source, entry, "score"), _category_index(gt, p, source, entry)))
     elif isinstance(data, dict) and isinstance(data.get("views"), list):
         exact, base = _image_by_name(gt)
         views = data["views"]

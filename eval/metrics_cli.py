@@ -47,7 +47,8 @@ def parse_range(text: str, default_step: float, option: str, bounds: tuple[float
     lo, hi = bounds
     for v in values[:2]:
         if not lo < v <= hi:
-            raise InputError("command line", option, None, f"{text!r}: thresholds must be in ({lo:g}, {hi:g}], got {v:g}")
+            raise InputError("command line", option, None,
+                             f"{text!r}: thresholds must be in ({lo:g}, {hi:g}], got {v:g}")
     step = values[2] if len(values) == 3 else default_step
     if step == 0 and values[0] != values[1]:
         raise InputError("command line", option, None, "step must be non-zero")

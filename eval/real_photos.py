@@ -192,7 +192,8 @@ def threshold_metrics(images: Sequence[SplitImage], kind: str, score_thresh: flo
     precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
     f1 = _ratio(2 * tp, 2 * tp + fp + fn)  # = 2PR / (P + R); 0 (not undefined) when nothing is found
     out = {"score_thresh": float(score_thresh), "iou": float(iou),
-           "boxes": "visible boxes" if kind == "boxes" else "predicted ellipse's box vs GT bbox, both clipped to the image",
+           "boxes": ("visible boxes" if kind == "boxes"
+                     else "predicted ellipse's box vs GT bbox, both clipped to the image"),
            "tp": tp, "fp": fp, "fn": fn, "ignored_predictions": n_ignored_pred, "ignored_gt": n_ignored_gt,
            "precision": precision, "recall": recall, "f1": f1}
     if kind != "boxes":
@@ -212,7 +213,8 @@ def box_ap(images: Sequence[SplitImage], kind: str, max_dets: int = 100) -> dict
         return box_iou_matrix(pb, gb)
 
     # the engine counts GT and predictions from these arrays; the similarity above decides the matches
-    dets = [ImageDetections(gt_ellipses=np.zeros((len(im.gt_boxes), 5)), pred_ellipses=np.zeros((len(im.pred_scores), 5)),
+    dets = [ImageDetections(gt_ellipses=np.zeros((len(im.gt_boxes), 5)),
+                            pred_ellipses=np.zeros((len(im.pred_scores), 5)),
                             pred_scores=np.asarray(im.pred_scores, float), gt_ignore=im.gt_ignore,
                             width=im.width, height=im.height, key=im.image_id) for im in images]
     ev = DetectionEvaluator(dets, max_dets, {"box_iou": similarity})
@@ -439,7 +441,8 @@ def metrics_markdown(m: dict) -> str:
              f"Weights: `{m.get('weights')}`; {m['n_images']} images, {m['n_gt']} GT ({m['split_kind']}), "
              f"{m['n_predictions']} predictions at the model's own score threshold.", "",
              f"## At score >= {t['score_thresh']:g}, box IoU >= {t['iou']:g} ({t['boxes']})", "",
-             "| precision | recall | F1 | TP | FP | FN | ignored GT (slivers) | median centre error (px) | (fraction of radius) |",
+             "| precision | recall | F1 | TP | FP | FN | ignored GT (slivers) | median centre error (px) "
+             "| (fraction of radius) |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
              f"| {_fmt(t['precision'], True)} | {_fmt(t['recall'], True)} | {_fmt(t['f1'], True)} | {t['tp']} | "
              f"{t['fp']} | {t['fn']} | {t['ignored_gt']} | {_fmt(t.get('median_center_error_px'))} | "
@@ -476,9 +479,11 @@ def _fmt_s(v) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m eval real-photos", description=__doc__.split("\n")[0])
     p.add_argument("--weights", help="weights .safetensors (default: the shipped weights)")
-    p.add_argument("--set", required=True, help="a split's annotations.json (e.g. ../shared/data/real/acfr_apples/val/annotations.json)")
+    p.add_argument("--set", required=True,
+                   help="a split's annotations.json (e.g. ../shared/data/real/acfr_apples/val/annotations.json)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--score-thresh", type=float, default=0.5, help="score threshold of precision/recall/F1 and the figure (0.5)")
+    p.add_argument("--score-thresh", type=float, default=0.5,
+                   help="score threshold of precision/recall/F1 and the figure (0.5)")
     p.add_argument("--iou", type=float, default=0.5, help="box IoU of a match for precision/recall/F1 (0.5)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scale", type=float, help="fixed working scale (model px per input px); default automatic")
@@ -531,7 +536,8 @@ def main(argv: list[str] | None = None) -> int:
                         "settings": {"score_thresh": args.score_thresh, "iou": args.iou, "scale": args.scale,
                                      "fruit_px": args.fruit_px, "preset": ROF_PRESET, "sliver_px": SLIVER_PX,
                                      "max_images": args.max_images},
-                        "timing": timing, "command": command_line(["-m", "eval", "real-photos", *(argv or sys.argv[2:])])})
+                        "timing": timing,
+                        "command": command_line(["-m", "eval", "real-photos", *(argv or sys.argv[2:])])})
         figure = detections_figure(records, results, args.figure, args.score_thresh) if args.figure else None
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -194,7 +194,8 @@ def render_study(doc: dict, out: Path) -> None:
             ax_axes.set_ylim(0, 1.0)
             res = doc["results"][data_name][key]
             med = res["median_angle_error_deg"]
-            ax_angle.set_title(f"({key}) {data_name}\nmedian |ΔΘ| " + ("–" if med is None else f"{med:.1f}°"), fontsize=8)
+            ax_angle.set_title(f"({key}) {data_name}\nmedian |ΔΘ| " + ("–" if med is None else f"{med:.1f}°"),
+                               fontsize=8)
             if r == len(datas) - 1:
                 ax_axes.set_xlabel("GT angle Θ (deg)")
             if c == 0:
@@ -211,11 +212,12 @@ def render_study(doc: dict, out: Path) -> None:
 
     lines = ["# Fig. 7 study: ellipse-regression strategies", "",
              "Command: `make tables` (or `python -m eval regression-study all`). "
-             f"Every strategy: {_iterations_text(doc['iterations'])} of batch 8 from random initialisation (the tables' cpu "
-             f"schedule); tested on the first {doc['test_images']} test images of each set; GT matched to the "
-             f"prediction whose visible box overlaps most (box IoU >= {doc['match_iou']}).", "",
-             "| strategy | | data | matched / GT | median angle error (deg) | angle error > 10° | median rel. error a | "
-             "median rel. error b | AP<sub>★</sub> (SOE preset) | AP<sup>Θ</sup><sub>★</sub> |",
+             f"Every strategy: {_iterations_text(doc['iterations'])} of batch 8 from random initialisation "
+             f"(the tables' cpu schedule); tested on the first {doc['test_images']} test images of each set; "
+             f"GT matched to the prediction whose visible box overlaps most (box IoU >= {doc['match_iou']}).", "",
+             "| strategy | | data | matched / GT | median angle error (deg) | angle error > 10° "
+             "| median rel. error a | median rel. error b | AP<sub>★</sub> (SOE preset) "
+             "| AP<sup>Θ</sup><sub>★</sub> |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     fmt = (lambda x, spec=".1f": "–" if x is None else format(x, spec))
     for data_name in datas:
@@ -223,8 +225,9 @@ def render_study(doc: dict, out: Path) -> None:
             res = doc["results"][data_name].get(key)
             if res is None:
                 continue
+            share = res["share_angle_error_over_10deg"]
             lines.append(f"| ({key}) | {STRATEGIES[key][0]} | {data_name} | {res['n_matched']} / {res['n_gt']} | "
-                         f"{fmt(res['median_angle_error_deg'])} | {fmt(None if res['share_angle_error_over_10deg'] is None else 100 * res['share_angle_error_over_10deg'])} % | "
+                         f"{fmt(res['median_angle_error_deg'])} | {fmt(None if share is None else 100 * share)} % | "
                          f"{fmt(res['median_rel_error_a'], '.3f')} | {fmt(res['median_rel_error_b'], '.3f')} | "
                          f"{fmt(res['AP_star'])} | {fmt(res['AP_theta_star'])} |")
     lines += ["", f"![Fig. 7 study]({out.with_suffix('.png').name})", ""]

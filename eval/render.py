@@ -79,7 +79,9 @@ class Hits:
     index: np.ndarray  # index of the nearest primitive within its kind (-1: none)
     point: np.ndarray  # world hit point (3)
     normal: np.ndarray  # world unit normal facing the camera (3)
-    local: np.ndarray  # primitive-frame coordinates: unit sphere for ellipsoids, (x, y, 0) for leaves, (s [m] along the axis, angle around it, 0) for capsules
+    # primitive-frame coordinates: unit sphere for ellipsoids, (x, y, 0) for leaves,
+    # (s [m] along the axis, angle around it, 0) for capsules
+    local: np.ndarray
     ray_dir: np.ndarray  # world ray direction (unit camera depth)
 
     @property
@@ -126,7 +128,8 @@ def intersect_ellipsoids(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray, pr
     return _near_root(a, half_b, c)
 
 
-def intersect_leaves(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray, prims: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def intersect_leaves(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray,
+                     prims: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray depths ``(Q,)`` (inf: miss) and leaf-plane coordinates ``x, y`` (Q,) of the hit points."""
     e1, e2 = prims.leaf_e1[i], prims.leaf_e2[i]
     normal = np.cross(e1, e2)
@@ -140,7 +143,8 @@ def intersect_leaves(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray, prims:
     return np.where(inside, t, np.inf), x, y
 
 
-def intersect_capsules(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray, prims: Primitives) -> tuple[np.ndarray, np.ndarray]:
+def intersect_capsules(origin: np.ndarray, dirs: np.ndarray, i: np.ndarray,
+                       prims: Primitives) -> tuple[np.ndarray, np.ndarray]:
     """Ray depths ``(Q,)`` (inf: miss) and the axial position ``s`` in [0, L] (metres) of the hit."""
     p0 = prims.capsule_p0[i]
     axis = prims.capsule_p1[i] - p0
@@ -202,7 +206,8 @@ def primitive_boxes(camera: Camera, prims: Primitives) -> tuple[np.ndarray, np.n
             eb[ok] = _dual_conic_boxes(dual_conic(camera.P, q)[0])
     else:
         eb = np.zeros((0, 4))
-    lb = _sphere_boxes(camera, prims.leaf_centers, prims.leaf_half_length) if len(prims.leaf_centers) else np.zeros((0, 4))
+    lb = (_sphere_boxes(camera, prims.leaf_centers, prims.leaf_half_length) if len(prims.leaf_centers)
+          else np.zeros((0, 4)))
     if len(prims.capsule_p0):
         b0 = _sphere_boxes(camera, prims.capsule_p0, prims.capsule_radius)
         b1 = _sphere_boxes(camera, prims.capsule_p1, prims.capsule_radius)
@@ -304,7 +309,8 @@ def cast(camera: Camera, prims: Primitives, cull: bool = True) -> Hits:
         ref = np.cross(wdir, np.array([0.0, 0.0, 1.0]) + 1e-3)
         ref /= np.linalg.norm(ref, axis=1, keepdims=True)
         local[sel, 0] = s
-        local[sel, 1] = np.arctan2(np.einsum("pi,pi->p", np.cross(ref, radial), wdir), np.einsum("pi,pi->p", ref, radial))
+        local[sel, 1] = np.arctan2(np.einsum("pi,pi->p", np.cross(ref, radial), wdir),
+                                   np.einsum("pi,pi->p", ref, radial))
     norm = np.linalg.norm(normal, axis=1, keepdims=True)
     normal = np.divide(normal, norm, out=np.zeros_like(normal), where=norm > 0)
     facing = np.einsum("pi,pi->p", normal, dirs) > 0  # two-sided leaves: flip toward the camera
@@ -317,7 +323,8 @@ def cast(camera: Camera, prims: Primitives, cull: bool = True) -> Hits:
 
 
 def bounding_spheres(prims: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every primitive's bounding sphere: ``(centers (P, 3), radii (P,), kind (P,) KIND_*, index within its kind (P,))``.
+    """Every primitive's bounding sphere: ``(centers (P, 3), radii (P,), kind (P,) KIND_*,
+    index within its kind (P,))``.
 
     Ellipsoids: centre and largest radius; leaves: centre and half-length (the lens
     lies within it since half-width <= half-length); capsules: the segment's midpoint

@@ -60,17 +60,20 @@ def _read_result_dir(d: Path) -> tuple[str, list[dict]]:
         metrics = json.loads((d / "metrics.json").read_text(encoding="utf-8"))
         preds = json.loads((d / "predictions.json").read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
-        raise InputError(str(d), None, None, f"not a real-photos output folder ({Path(exc.filename).name} missing)") from None
+        raise InputError(str(d), None, None,
+                         f"not a real-photos output folder ({Path(exc.filename).name} missing)") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(str(d), None, None, f"unreadable real-photos output ({exc})") from None
     if not isinstance(metrics, dict) or not isinstance(metrics.get("set"), str) or not isinstance(preds, list):
-        raise InputError(str(d / "metrics.json"), None, "set", "expected the metrics.json of python -m eval real-photos")
+        raise InputError(str(d / "metrics.json"), None, "set",
+                         "expected the metrics.json of python -m eval real-photos")
     return metrics["set"], preds
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval calibrate-scores", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", required=True, help="the weights the results were made with (.safetensors, .json beside it)")
+    ap.add_argument("--weights", required=True,
+                    help="the weights the results were made with (.safetensors, .json beside it)")
     ap.add_argument("--results", nargs="+", required=True, help="real-photos output folders of validation splits")
     ap.add_argument("--write", action="store_true", help="store the new score_logit_shift in the weights' JSON")
     args = ap.parse_args(argv)
@@ -89,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         i = int(np.argmax(mean))
         for name, c in zip(names, curves):
             print(f"{name}: F1 {100 * c[i05]:.1f} at 0.5 -> {100 * c[i]:.1f} at {t:.2f}")
-        print(f"mean F1 {100 * mean[i05]:.1f} -> {100 * mean[i]:.1f}; score_logit_shift {config.score_logit_shift:.3f} -> {shift:.3f}")
+        print(f"mean F1 {100 * mean[i05]:.1f} -> {100 * mean[i]:.1f}; "
+              f"score_logit_shift {config.score_logit_shift:.3f} -> {shift:.3f}")
         if args.write:
             path = config_path_for(args.weights)
             doc = json.loads(path.read_text(encoding="utf-8"))

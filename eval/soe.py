@@ -126,7 +126,8 @@ def sample_soe_layout(rng: np.random.Generator, size: int = IMAGE_SIZE) -> SoeLa
     while True:
         center = np.full(2, (size - 1) / 2) + rng.uniform(-10, 10, 2)
         ellipses = np.stack([_sample_ellipse(rng, center, size) for _ in range(int(rng.integers(5, 11)))])
-        triangles = [_random_triangle(rng, center + rng.uniform(-40, 40, 2), 8, 30) for _ in range(int(rng.integers(1, 4)))]
+        triangles = [_random_triangle(rng, center + rng.uniform(-40, 40, 2), 8, 30)
+                     for _ in range(int(rng.integers(1, 4)))]
         emasks = rasterized_ellipse_masks(ellipses, size, size)
         tmasks = list(triangle_masks(np.array(triangles), size))
         for _round in range(60):
@@ -161,8 +162,10 @@ def sample_soe_layout(rng: np.random.Generator, size: int = IMAGE_SIZE) -> SoeLa
         if len(ellipses):
             break
     h0, s0, v0 = rng.uniform(0, 1), rng.uniform(0.35, 0.9), rng.uniform(0.45, 0.95)
-    ecol = np.stack([hsv_color(h0 + rng.normal(0, 0.03), s0 + rng.normal(0, 0.08), v0 + rng.normal(0, 0.08)) for _ in ellipses])
-    tcol = np.stack([hsv_color(rng.uniform(), rng.uniform(0, 0.9), rng.uniform(0.1, 1.0)) for _ in triangles]).reshape(-1, 3)
+    ecol = np.stack([hsv_color(h0 + rng.normal(0, 0.03), s0 + rng.normal(0, 0.08), v0 + rng.normal(0, 0.08))
+                     for _ in ellipses])
+    tcol = np.stack([hsv_color(rng.uniform(), rng.uniform(0, 0.9), rng.uniform(0.1, 1.0))
+                     for _ in triangles]).reshape(-1, 3)
     return SoeLayout(ellipses, np.array(triangles).reshape(-1, 3, 2), ecol, tcol, size)
 
 
@@ -184,7 +187,8 @@ def sample_separated_layout(rng: np.random.Generator, size: int = IMAGE_SIZE) ->
             break
     ellipses = np.stack(ellipses)
     h0, s0, v0 = rng.uniform(0, 1), rng.uniform(0.35, 0.9), rng.uniform(0.45, 0.95)
-    ecol = np.stack([hsv_color(h0 + rng.normal(0, 0.03), s0 + rng.normal(0, 0.08), v0 + rng.normal(0, 0.08)) for _ in ellipses])
+    ecol = np.stack([hsv_color(h0 + rng.normal(0, 0.03), s0 + rng.normal(0, 0.08), v0 + rng.normal(0, 0.08))
+                     for _ in ellipses])
     return SoeLayout(ellipses, np.zeros((0, 3, 2)), ecol, np.zeros((0, 3)), size)
 
 
@@ -230,7 +234,8 @@ def generate_soe_split(out_dir: str | Path, split: str, n_images: int, seed: int
         raise ValueError(f"layout must be one of {tuple(LAYOUTS)}, got {layout!r}")
     out_dir = Path(out_dir)
     tasks = [(str(out_dir), split, seed, i, layout) for i in range(n_images)]
-    coco = CocoBuilder(f"SOE ({split}), seed {seed}" if layout == "occluded" else f"SOE {layout} ({split}), seed {seed}")
+    coco = CocoBuilder(f"SOE ({split}), seed {seed}" if layout == "occluded"
+                       else f"SOE {layout} ({split}), seed {seed}")
     if workers <= 1:
         results = map(_render_image, tasks)
         pool = None

@@ -130,7 +130,8 @@ def box_table_md(rows: dict[str, dict], dataset: str) -> str:
 
 
 def standard_table_md(rows: dict[str, dict]) -> str:
-    lines = ["| Method | " + " | ".join(f"{k} (pixel IoU)" for k in STANDARD_COLUMNS) + " | AP<sub>50:95</sub> (ellipse IoU) |",
+    lines = ["| Method | " + " | ".join(f"{k} (pixel IoU)" for k in STANDARD_COLUMNS)
+             + " | AP<sub>50:95</sub> (ellipse IoU) |",
              "|---|" + "|".join("---:" for _ in STANDARD_COLUMNS) + "|---:|"]
     for row in ROWS:
         if row.key in rows:
@@ -141,7 +142,8 @@ def standard_table_md(rows: dict[str, dict]) -> str:
 
 
 def budget_md(rows: dict[str, dict]) -> str:
-    lines = ["| Method | iterations | batch | optimizer, lr | device, threads | images/s | wall (min) | ms/image (test) |",
+    lines = ["| Method | iterations | batch | optimizer, lr | device, threads | images/s | wall (min) "
+             "| ms/image (test) |",
              "|---|---:|---:|---|---|---:|---:|---:|"]
     for row in ROWS:
         if row.key not in rows:
@@ -198,7 +200,8 @@ def plot_curves(rows: dict[str, dict], out: Path, title: str) -> None:
         fppi = np.maximum(np.asarray(c["fppi"], float), 1e-3)
         ax2.plot(fppi, c["miss_rate"], label=row.label)
     iou = next(iter(rows.values()))["curves_iou"]
-    ax1.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.01), title=f"precision-recall, ellipse IoU {iou}")
+    ax1.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.01),
+            title=f"precision-recall, ellipse IoU {iou}")
     ax2.set(xscale="log", yscale="log", xlabel="false positives per image", ylabel="miss rate", xlim=(1e-2, 10),
             ylim=(0.05, 1.0), title=f"miss rate vs FPPI, ellipse IoU {iou}")
     for ax in (ax1, ax2):

@@ -22,7 +22,8 @@ def value_noise(rng: np.random.Generator, height: int, width: int, cells: int, c
     return up[..., 0] if channels == 1 else up
 
 
-def fractal_noise(rng: np.random.Generator, height: int, width: int, octaves: int = 4, base_cells: int = 4) -> np.ndarray:
+def fractal_noise(rng: np.random.Generator, height: int, width: int, octaves: int = 4,
+                  base_cells: int = 4) -> np.ndarray:
     """Sum of value-noise octaves (cells doubling, amplitude halving), normalised to about [-1, 1]."""
     out = np.zeros((height, width), np.float32)
     amp, total = 1.0, 0.0
@@ -59,7 +60,8 @@ def orchard_background(rng: np.random.Generator, height: int, width: int, scale:
         return int(n) if scale == 1.0 else int(round(int(n) * scale))
 
     yy = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None, None]
-    sky_top = np.array([0.45, 0.62, 0.88], np.float32) * rng.uniform(0.85, 1.1) if rng.random() < 0.7 else np.full(3, rng.uniform(0.6, 0.85), np.float32)
+    sky_top = (np.array([0.45, 0.62, 0.88], np.float32) * rng.uniform(0.85, 1.1) if rng.random() < 0.7
+               else np.full(3, rng.uniform(0.6, 0.85), np.float32))
     sky_low = np.clip(sky_top + rng.uniform(0.1, 0.3), 0, 1)
     img = sky_top * (1 - yy) + sky_low * yy
     img = np.broadcast_to(img, (h, w, 3)).copy()

@@ -115,7 +115,8 @@ def _read_reconstruction(model_dir: Path):
     try:
         import pycolmap
     except ImportError:  # pragma: no cover - pycolmap is a dependency
-        raise InputError(str(model_dir), None, None, "reading a COLMAP model needs pycolmap (pip install pycolmap)") from None
+        raise InputError(str(model_dir), None, None,
+                         "reading a COLMAP model needs pycolmap (pip install pycolmap)") from None
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as exc:  # pycolmap raises RuntimeError / ValueError with COLMAP's own message
@@ -181,13 +182,15 @@ def save_colmap_text(folder: str | os.PathLike, cameras: dict[str, Camera]) -> N
 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    cam_lines, img_lines = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"], ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
+    cam_lines = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    img_lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
     for i, (name, cam) in enumerate(cameras.items(), start=1):
         fx, fy = cam.K[0, 0], cam.K[1, 1]
         cx, cy = cam.K[0, 2] + COLMAP_PIXEL_OFFSET, cam.K[1, 2] + COLMAP_PIXEL_OFFSET
         dist = [] if cam.distortion is None else [float(x) for x in cam.distortion]
         model = {0: "PINHOLE", 4: "OPENCV", 8: "FULL_OPENCV"}[len(dist)]
-        cam_lines.append(" ".join([str(i), model, str(cam.width), str(cam.height)] + [repr(float(v)) for v in (fx, fy, cx, cy, *dist)]))
+        cam_lines.append(" ".join([str(i), model, str(cam.width), str(cam.height)]
+                                  + [repr(float(v)) for v in (fx, fy, cx, cy, *dist)]))
         w2c = cam.world_to_camera
         qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
         img_lines.append(" ".join([str(i)] + [repr(float(v)) for v in (qw, qx, qy, qz, *w2c[:3, 3])] + [str(i), name]))

@@ -105,6 +105,7 @@ def _probe_writable(folder, path, flag: str) -> None:
     try:
         fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=folder)
     except OSError as exc:
-        raise InputError(str(path), None, None, f"{flag}: {str(folder)!r} is not writable ({exc.strerror or exc})") from None
+        raise InputError(str(path), None, None,
+                         f"{flag}: {str(folder)!r} is not writable ({exc.strerror or exc})") from None
     os.close(fd)
     os.unlink(probe)

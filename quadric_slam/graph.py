@@ -6,8 +6,9 @@ log-radii ``r<i>`` (a 3-vector, ``radii = exp(r)``). Each detection is compared 
 ``C* = P Q* P^T`` (:mod:`quadric_slam.projection`) in pixels, whitened by its sigma and wrapped in a
 robust kernel; all detections of one object sit in one vectorised factor,
 :func:`quadric_slam.quadric_factor.make_object_factor` (analytic Jacobians; the same error and linearised
-system as one :func:`quadric_slam.quadric_factor.make_quadric_factor` per detection). Camera poses are constants by default; with ``refine_poses=True`` each camera that saw
-something becomes a Pose3 variable ``x<j>`` with a ``PriorFactorPose3`` at its input pose.
+system as one :func:`quadric_slam.quadric_factor.make_quadric_factor` per detection). Camera poses are
+constants by default; with ``refine_poses=True`` each camera that saw something becomes a Pose3 variable
+``x<j>`` with a ``PriorFactorPose3`` at its input pose.
 
 Objects seen in at most ``radii_prior_max_detections`` (default 2) images get a weak prior on their
 log-radii (at the initial log-radii, ``log_radii_prior_sigma``, default 1.0, i.e. a factor e on the
@@ -23,7 +24,8 @@ objects it is put on. With ``m = mean(s)`` (the log of the geometric-mean radius
 
     m ~ N(log(radius_m), size_sigma^2),   d ~ N(0, shape_sigma^2 (I - 1 1^T / 3))
 
-i.e. ``s ~ N(log(radius_m) 1, Sigma)`` with ``Sigma`` in :meth:`ShapePrior.covariance`. It does not depend on the order of the axes (the variable's radii are
+i.e. ``s ~ N(log(radius_m) 1, Sigma)`` with ``Sigma`` in :meth:`ShapePrior.covariance`. It does not
+depend on the order of the axes (the variable's radii are
 unsorted) and is one ``gtsam.PriorFactorVector`` (linear, exact Jacobian: the identity). Its job is
 the objects the views leave ill-posed (a narrow baseline leaves the radius along the viewing direction
 almost free, and noise then drives it to zero, a disc): the prior keeps such an ellipsoid near a
@@ -116,7 +118,8 @@ def _pose3(matrix4: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3(_orthonormal(m[:3, :3])), m[:3, 3].copy())
 
 
-def _to_design_covariance(pose_cov: np.ndarray, cross: np.ndarray, radii_cov: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+def _to_design_covariance(pose_cov: np.ndarray, cross: np.ndarray, radii_cov: np.ndarray,
+                          rotation: np.ndarray) -> np.ndarray:
     """Reorder a GTSAM joint ``[(omega, v), s]`` covariance into ``(position (world), omega, s)``."""
     full = np.zeros((9, 9))
     full[:6, :6] = pose_cov
@@ -161,14 +164,16 @@ class _CameraArrays:
         return np.stack([self.world_to_camera[o.view] for o in obs]), np.stack([self.K[o.view] for o in obs])
 
 
-def _object_observations(obs: list[EllipseObservation], arrays: _CameraArrays, default_sigma_px: float) -> ObjectObservations:
+def _object_observations(obs: list[EllipseObservation], arrays: _CameraArrays,
+                         default_sigma_px: float) -> ObjectObservations:
     """One object's detections as its factor holds them (cameras, residual-space measurements and sigmas)."""
     sigmas = np.stack([residual_sigmas(o.ellipse, o.sigma, default_sigma_px) for o in obs])
     w2c, k_mat = arrays.stack(obs)
     return ObjectObservations(w2c, k_mat, measurement_vectors(np.stack([o.ellipse for o in obs])), sigmas)
 
 
-def _reprojection_rms(pose: np.ndarray, log_radii: np.ndarray, obs: list[EllipseObservation], arrays: _CameraArrays) -> float:
+def _reprojection_rms(pose: np.ndarray, log_radii: np.ndarray, obs: list[EllipseObservation],
+                      arrays: _CameraArrays) -> float:
     """``sqrt(mean |r|^2)`` (pixels) of the unwhitened residuals; inf if a detection no longer projects."""
     proj = project_views(pose, log_radii, *arrays.stack(obs))
     if not proj.valid.all():  # a detection the refined ellipsoid no longer projects into
@@ -184,7 +189,9 @@ def _object_factors(active: list[int], observations: list[list[EllipseObservatio
     given) :func:`make_object_factor` each, else one :class:`ObjectFactorBatch` evaluating them together."""
     obs = [_object_observations(observations[i], arrays, default_sigma_px) for i in active]
     if cam_index is None:
-        return ObjectFactorBatch([(_pose_key(i), _radii_key(i)) for i in active], obs, robust, robust_k).factors() if active else []
+        if not active:
+            return []
+        return ObjectFactorBatch([(_pose_key(i), _radii_key(i)) for i in active], obs, robust, robust_k).factors()
     return [make_object_factor(_pose_key(i), _radii_key(i), o, robust, robust_k,
                                camera_pose_keys=[_camera_key(cam_index[d.view]) for d in observations[i]])
             for i, o in zip(active, obs)]

@@ -53,7 +53,8 @@ class ConicImage:
 
 
 def dual_conic(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``C* = P Q* P^T`` (..., 3, 3) and the centre depth ``z = -(P Q*)[2,3]`` (...) for ``P`` (..., 3, 4), ``Q*`` (..., 4, 4).
+    """``C* = P Q* P^T`` (..., 3, 3) and the centre depth ``z = -(P Q*)[2,3]`` (...) for ``P`` (..., 3, 4),
+    ``Q*`` (..., 4, 4).
 
     One camera and many quadrics (``P`` 3x4, ``Q*`` (H, 4, 4)) take two matrix products over the whole batch.
     """
@@ -126,12 +127,14 @@ def sphere_image_entries(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) 
 
 
 def project_dual_quadrics(p: np.ndarray, q: np.ndarray) -> ConicImage:
-    """The images of dual quadrics ``Q*`` (..., 4, 4; ``Q*[3,3] = -1``) by cameras ``P`` (..., 3, 4), with the validity rule."""
+    """The images of dual quadrics ``Q*`` (..., 4, 4; ``Q*[3,3] = -1``) by cameras ``P`` (..., 3, 4), with the
+    validity rule."""
     return image_parts(*dual_conic(p, q))
 
 
 def sqrt_shape(m: np.ndarray) -> np.ndarray:
-    """``S = M^(1/2)`` (..., 2, 2) of positive-definite 2x2 matrices: ``(M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M))``."""
+    """``S = M^(1/2)`` (..., 2, 2) of positive-definite 2x2 matrices:
+    ``(M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M))``."""
     m = np.asarray(m, float)
     delta = np.sqrt(m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0])
     tau = np.sqrt(m[..., 0, 0] + m[..., 1, 1] + 2.0 * delta)

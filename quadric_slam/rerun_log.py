@@ -112,7 +112,8 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
 
 
 def framing_eye(cameras: Sequence[Camera], target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """An eye position and look target for the 3D view: from the cameras' side, above, at EYE_DISTANCE x their distance."""
+    """An eye position and look target for the 3D view: from the cameras' side, above, at EYE_DISTANCE x their
+    distance."""
     target = np.asarray(target, float)
     offsets = np.stack([c.center for c in cameras]) - target
     dist = float(np.mean(np.linalg.norm(offsets, axis=1)))
@@ -168,8 +169,9 @@ def _score_labels(scores: Sequence[float | None]) -> list[str]:
     return [f"{s:.2f}" if s is not None else "" for s in scores]
 
 
-def log_detections(rec: rr.RecordingStream, image_name: str, ellipses: np.ndarray, scores: Sequence[float | None] | None = None,
-                   object_ids: Sequence[int | None] | None = None, entity: str = "detections") -> None:
+def log_detections(rec: rr.RecordingStream, image_name: str, ellipses: np.ndarray,
+                   scores: Sequence[float | None] | None = None, object_ids: Sequence[int | None] | None = None,
+                   entity: str = "detections") -> None:
     """Closed rotated ellipses ``(N, 5)`` (pixels) under ``world/cameras/<view>/image/<entity>``.
 
     With ``object_ids`` (per detection; None: it gave no object) each is drawn in its object's colour,
@@ -247,7 +249,8 @@ def log_scene(
         log_detections(rec, name, ellipses, scores, None if detection_ids is None else detection_ids[name])
     if report_markdown is not None:
         log_report(rec, report_markdown)
-    log_ellipsoids(rec, ELLIPSOIDS_ENTITY, list(estimates), list(estimate_ids), estimate_labels, solid=True, show_labels=True)
+    log_ellipsoids(rec, ELLIPSOIDS_ENTITY, list(estimates), list(estimate_ids), estimate_labels, solid=True,
+                   show_labels=True)
     if ground_truth:
         log_ellipsoids(rec, GROUND_TRUTH_ENTITY, list(ground_truth), list(ground_truth_ids), ground_truth_labels,
                        solid=False, colors=np.tile(np.array([[40, 220, 90]], np.uint8), (len(ground_truth), 1)))

@@ -165,7 +165,8 @@ def _dumps_layered(obj: Any, indent: int, levels: int, depth: int = 0) -> str:
     return "[\n" + ",\n".join(inner + _dumps_layered(v, indent, levels, depth + 1) for v in obj) + "\n" + pad + "]"
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2, one_line_below: int | None = None) -> None:
+def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2,
+                      one_line_below: int | None = None) -> None:
     """Write ``obj`` as JSON atomically; numpy arrays/scalars become lists/numbers.
 
     ``one_line_below``: objects and arrays nested deeper than this many levels are written on one line each
@@ -253,7 +254,8 @@ def _rotation(r: np.ndarray, file: str, entry: str | None, field: str) -> np.nda
         if np.linalg.det(r) < 0 and is_rotation(-r, tol=ROTATION_TOLERANCE):
             raise InputError(file, entry, field, "is a reflection (determinant -1), not a rotation")
         dev = float(np.abs(r.T @ r - np.eye(3)).max())
-        raise InputError(file, entry, field, f"is not a rotation (max |R^T R - I| = {dev:.2e}, det = {np.linalg.det(r):.6f})")
+        raise InputError(file, entry, field,
+                         f"is not a rotation (max |R^T R - I| = {dev:.2e}, det = {np.linalg.det(r):.6f})")
     u, _, vt = np.linalg.svd(r)
     return u @ vt
 
@@ -358,7 +360,8 @@ def _colmap_model_path(path: Path) -> Path | None:
     ``cameras``/``images``/``points3D`` ``.txt``/``.bin`` files); None for a JSON poses file."""
     if path.is_dir():
         return path
-    if path.is_file() and path.stem in ("cameras", "images", "points3D", "rigs", "frames") and path.suffix in (".txt", ".bin"):
+    if (path.is_file() and path.stem in ("cameras", "images", "points3D", "rigs", "frames")
+            and path.suffix in (".txt", ".bin")):
         return path.parent
     return None
 
@@ -399,7 +402,8 @@ def _load_native(data: dict, file: str, vdir: Path | None) -> dict[str, Camera]:
     return cameras
 
 
-def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tuple[np.ndarray, int, int, np.ndarray | None]:
+def _nerfstudio_intrinsics(frame: dict, top: dict, file: str,
+                           entry: str) -> tuple[np.ndarray, int, int, np.ndarray | None]:
     def get(key: str) -> tuple[Any, str | None]:
         if key in frame:
             return frame[key], entry
@@ -409,13 +413,15 @@ def _nerfstudio_intrinsics(frame: dict, top: dict, file: str, entry: str) -> tup
 
     model, model_entry = get("camera_model")
     if model is not None and (not isinstance(model, str) or model.upper() not in _PINHOLE_MODELS):
-        raise InputError(file, model_entry, "camera_model", f"{model!r} is not a pinhole model (supported: {', '.join(_PINHOLE_MODELS)})")
+        raise InputError(file, model_entry, "camera_model",
+                         f"{model!r} is not a pinhole model (supported: {', '.join(_PINHOLE_MODELS)})")
     coeffs = {}
     for key in _DISTORTION_KEYS:
         value, where = get(key)
         coeffs[key] = 0.0 if value is None else _number(value, file, where, key)
         if key == "k4" and coeffs[key] != 0.0:
-            raise InputError(file, where, key, "k4 (a fisheye or rational lens) is not supported; undistort the images and set it to 0")
+            raise InputError(file, where, key,
+                             "k4 (a fisheye or rational lens) is not supported; undistort the images and set it to 0")
     # OpenCV order (k1, k2, p1, p2, k3); localize undistorts the images with it before detection
     dist = np.array([coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"], coeffs["k3"]])
     sizes = []
@@ -469,7 +475,8 @@ def _resolve_nerfstudio_path(value: Any, file: str, entry: str, poses_dir: Path,
     for p in candidates:
         found = p if p.is_file() else None
         if found is None and not p.suffix:
-            found = next((p.with_name(p.name + ext) for ext in IMAGE_EXTENSIONS + tuple(e.upper() for e in IMAGE_EXTENSIONS)
+            found = next((p.with_name(p.name + ext)
+                          for ext in IMAGE_EXTENSIONS + tuple(e.upper() for e in IMAGE_EXTENSIONS)
                           if p.with_name(p.name + ext).is_file()), None)
         if found is not None:
             return found.relative_to(vroot).as_posix()
@@ -604,7 +611,8 @@ def _parse_detection(d: Any, file: str, entry: str) -> Detection:
     if d.get("visible_box") is not None:
         box = _array(d["visible_box"], (4,), file, entry, "visible_box")
         if box[2] < box[0] or box[3] < box[1]:
-            raise InputError(file, entry, "visible_box", f"must be [x0, y0, x1, y1] with x0 <= x1 and y0 <= y1, got {box.tolist()}")
+            raise InputError(file, entry, "visible_box",
+                             f"must be [x0, y0, x1, y1] with x0 <= x1 and y0 <= y1, got {box.tolist()}")
     sigma = None
     if d.get("sigma") is not None:
         sigma = _array(d["sigma"], (5,), file, entry, "sigma")
@@ -681,7 +689,8 @@ def load_ellipsoids(path: str | os.PathLike) -> list[EllipsoidRecord]:
         radii = _array(_require(item, "radii", file, entry), (3,), file, entry, "radii")
         if np.any(radii <= 0):
             raise InputError(file, entry, "radii", f"must be positive, got {radii.tolist()}")
-        rot = _rotation(_array(_require(item, "rotation", file, entry), (3, 3), file, entry, "rotation"), file, entry, "rotation")
+        rot = _rotation(_array(_require(item, "rotation", file, entry), (3, 3), file, entry, "rotation"),
+                        file, entry, "rotation")
         rec = EllipsoidRecord(id=oid, ellipsoid=Ellipsoid(center, radii, rot))
         if item.get("views") is not None:
             v = item["views"]
@@ -772,8 +781,9 @@ def check_detections_hash(ellipsoids_path: str | os.PathLike, detections_path: s
     except OSError as exc:
         raise InputError(str(detections_path), None, None, f"cannot be read ({exc.strerror or exc})") from None
     if have != want:
-        raise InputError(file, None, "detections_sha256", f"{str(detections_path)!r} is not the detections file these "
-                         "ellipsoids were built from (its SHA-256 differs): its [image, index] references would be wrong")
+        raise InputError(file, None, "detections_sha256",
+                         f"{str(detections_path)!r} is not the detections file these ellipsoids were built from "
+                         "(its SHA-256 differs): its [image, index] references would be wrong")
 
 
 def save_ellipsoids(path: str | os.PathLike, records: Iterable[EllipsoidRecord]) -> None:

@@ -54,7 +54,8 @@ class ShapePrior:
         """The prior as a GTSAM factor (``gtsam.PriorFactorVector``) on the ``log_radii_key`` Vector3."""
         import gtsam  # here, so that the command line can build a prior without loading GTSAM
 
-        return gtsam.PriorFactorVector(log_radii_key, self.mean, gtsam.noiseModel.Gaussian.Covariance(self.covariance()))
+        return gtsam.PriorFactorVector(log_radii_key, self.mean,
+                                       gtsam.noiseModel.Gaussian.Covariance(self.covariance()))
 
     def plausible(self, radii: np.ndarray) -> bool:
         """True when the radii (m) are finite and positive with largest / smallest within ``max_aspect``."""

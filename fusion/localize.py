@@ -84,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="Ellipse R-CNN weights (.safetensors) instead of the shipped ones")
     size = p.add_mutually_exclusive_group()
     size.add_argument("--scale", type=positive_float, default=None,
-                      help="detector working scale (model px per image px); default: chosen per image from probe passes")
+                      help="detector working scale (model px per image px); "
+                           "default: chosen per image from probe passes")
     size.add_argument("--fruit-px", type=positive_float, default=None,
                       help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
     p.add_argument("--score-thresh", type=score_fraction, default=None,
@@ -97,22 +98,27 @@ def build_parser() -> argparse.ArgumentParser:
     units.add_argument("--fruit-diameter", type=positive_float, metavar="METRES",
                        help="scale-free poses (COLMAP): the median fruit diameter in metres; the poses are scaled "
                        "so that the localized fruit have it (a size prior, so sizes then carry no information)")
-    p.add_argument("--gt", help="gt.json: ground truth; adds the errors to report.md and fruit.csv and writes report.json")
+    p.add_argument("--gt",
+                   help="gt.json: ground truth; adds the errors to report.md and fruit.csv and writes report.json")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--rrd", help="Rerun recording to write (default OUT/recording.rrd)")
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer on the recording "
                         "(needs a display, DISPLAY or WAYLAND_DISPLAY: checked before any work)")
-    viewer.add_argument("--serve", action="store_true", help="also serve the Rerun web viewer on 127.0.0.1 only, on free "
-                        "ports; prints the URL; Ctrl-C ends")
-    p.add_argument("--refine-poses", action="store_true", help="refine the camera poses too (priors at the input poses)")
-    p.add_argument("--min-views", type=int, default=2, help="objects seen in fewer views are not localized (default 2, at least 2)")
-    p.add_argument("--no-sigma", action="store_true", help="ignore the detections' sigma (1 px for every ellipse parameter)")
+    viewer.add_argument("--serve", action="store_true", help="also serve the Rerun web viewer on 127.0.0.1 only, "
+                        "on free ports; prints the URL; Ctrl-C ends")
+    p.add_argument("--refine-poses", action="store_true",
+                   help="refine the camera poses too (priors at the input poses)")
+    p.add_argument("--min-views", type=int, default=2,
+                   help="objects seen in fewer views are not localized (default 2, at least 2)")
+    p.add_argument("--no-sigma", action="store_true",
+                   help="ignore the detections' sigma (1 px for every ellipse parameter)")
     from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, shape_prior_arg
 
     p.add_argument("--shape-prior", type=shape_prior_arg, default=DEFAULT_SHAPE_PRIOR, metavar="PRIOR",
-                   help="weak prior on each object's log-radii, for objects the views leave ill-posed (narrow baseline, "
-                        "two views): 'fruit' (default: 4 cm, size sigma 0.7, shape sigma 0.3, plausible up to 3:1), "
+                   help="weak prior on each object's log-radii, for objects the views leave ill-posed "
+                        "(narrow baseline, two views): 'fruit' (default: 4 cm, size sigma 0.7, shape sigma 0.3, "
+                        "plausible up to 3:1), "
                         "'off', a radius in metres, or key=value pairs over the fruit default "
                         "(radius, size_sigma, shape_sigma, max_aspect), e.g. 'radius=0.05,max_aspect=2'")
     p.add_argument("--shape-prior-mode", choices=SHAPE_PRIOR_MODES, default="auto",
@@ -160,7 +166,8 @@ def check_object_ids(detections: dict[str, list[Detection]], file: str) -> None:
                 raise InputError(file, f"views[{i}].detections[{j}]", "object_id", f"must be >= 0, got {d.object_id}")
             if d.object_id in seen:
                 raise InputError(file, f"views[{i}].detections[{j}]", "object_id",
-                                 f"object {d.object_id} appears twice in {name!r} (also detections[{seen[d.object_id]}])")
+                                 f"object {d.object_id} appears twice in {name!r} "
+                                 f"(also detections[{seen[d.object_id]}])")
             seen[d.object_id] = j
 
 
@@ -188,7 +195,8 @@ DEFAULT_SCORE_THRESH = 0.3
 
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,
-                  fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
+                  fruit_px: float | None = None,
+                  score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
     """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image; ``scale`` /
     ``fruit_px`` set the working scale (native-scale models; default: automatic per image);
     detections scoring below ``score_thresh`` are dropped (None: the model's own threshold)."""
@@ -202,7 +210,8 @@ def detect_images(detector, images: dict[str, np.ndarray], progress: bool = Fals
 
 
 def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool, scale: float | None = None,
-                 fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
+                 fruit_px: float | None = None,
+                 score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
@@ -220,12 +229,15 @@ def ellipsoids_document(result, refine_poses: bool, units: str = "m", detections
     for o in result.objects:
         e = o.ellipsoid
         item = {"id": int(o.id), "center": e.center, "radii": e.radii, "rotation": e.rotation, "views": o.views,
-                "detections": [[n, int(k)] for n, k in o.detections], "reprojection_rms_px": float(o.reprojection_rms_px)}
+                "detections": [[n, int(k)] for n, k in o.detections],
+                "reprojection_rms_px": float(o.reprojection_rms_px)}
         if o.covariance is not None:
             item["covariance"] = np.asarray(o.covariance, float)
         items.append(item)
-    doc = {"units": units, **({"detections_sha256": detections_sha256} if detections_sha256 else {}), "ellipsoids": items,
-           "unlocalized": [{"detections": [[n, int(k)] for n, k in u.detections], "reason": u.reason} for u in result.unlocalized]}
+    doc = {"units": units, **({"detections_sha256": detections_sha256} if detections_sha256 else {}),
+           "ellipsoids": items,
+           "unlocalized": [{"detections": [[n, int(k)] for n, k in u.detections], "reason": u.reason}
+                           for u in result.unlocalized]}
     if refine_poses:
         doc["camera_to_world"] = {n: np.asarray(m, float) for n, m in result.camera_to_world.items()}
     return doc
@@ -267,13 +279,15 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
     path.parent.mkdir(parents=True, exist_ok=True)
     rec.save(str(path), default_blueprint=bp)
     _, gt_labels = _gt_labels(report) if report else ({}, {})
-    cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world)) for n, c in cameras.items()}
+    cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world))
+            for n, c in cameras.items()}
     ids = rerun_log.detection_object_ids({n: len(ds) for n, ds in detections.items()},
                                          {o.id: o.detections for o in result.objects})
     try:
         rerun_log.log_scene(
             rec, cams, images,
-            {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds]) for n, ds in detections.items()},
+            {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds])
+             for n, ds in detections.items()},
             estimates=[o.ellipsoid for o in result.objects], estimate_ids=[o.id for o in result.objects],
             ground_truth=[r.ellipsoid for r in gt_records] if gt_records else (),
             ground_truth_ids=[r.id for r in gt_records] if gt_records else (),
@@ -391,11 +405,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
     if progress:
         msg = f"{PROG}: {len(result.objects)} objects from {result.n_detections} detections in {len(cameras)} views " \
-              f"(pipeline {t_pipeline:.2f} s, with outputs {time.perf_counter() - t0:.2f} s); wrote {out}/ellipsoids.json, {rrd}"
+              f"(pipeline {t_pipeline:.2f} s, with outputs {time.perf_counter() - t0:.2f} s); " \
+              f"wrote {out}/ellipsoids.json, {rrd}"
         if report is not None:
-            m = report["mean"]
-            msg += (f"; mean errors {m['position_error_cm'] if m['position_error_cm'] is not None else float('nan'):.2f} cm, "
-                    f"{m['size_error_percent'] if m['size_error_percent'] is not None else float('nan'):.2f} %")
+            pos, size = report["mean"]["position_error_cm"], report["mean"]["size_error_percent"]
+            msg += (f"; mean errors {pos if pos is not None else float('nan'):.2f} cm, "
+                    f"{size if size is not None else float('nan'):.2f} %")
         print(msg, file=sys.stderr)
     open_viewer(rrd, args.spawn, args.serve, PROG)
     return 0

@@ -51,7 +51,8 @@ def known_distance_scale(cameras: Mapping[str, Camera], image_a: str, image_b: s
                              + ", ".join(list(cameras)[:5]) + (", ..." if len(cameras) > 5 else "") + ")")
     model = float(np.linalg.norm(cameras[image_a].center - cameras[image_b].center))
     if model <= 1e-12 * max(1.0, max(float(np.linalg.norm(c.center)) for c in cameras.values())):
-        raise InputError(where, None, None, f"the camera centres of {image_a!r} and {image_b!r} coincide; pick two views taken apart")
+        raise InputError(where, None, None,
+                         f"the camera centres of {image_a!r} and {image_b!r} coincide; pick two views taken apart")
     return d / model
 
 

@@ -55,7 +55,8 @@ def remove_stale_staging(out: Path) -> None:
         return
     for entry in parent.iterdir():
         m = _STAGING.match(entry.name)
-        if m and m["name"] == out.name and entry.is_dir() and int(m["pid"]) != os.getpid() and not _pid_alive(int(m["pid"])):
+        if (m and m["name"] == out.name and entry.is_dir() and int(m["pid"]) != os.getpid()
+                and not _pid_alive(int(m["pid"]))):
             shutil.rmtree(entry, ignore_errors=True)
 
 

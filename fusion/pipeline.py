@@ -156,16 +156,19 @@ def localize_detections(
     taken_ids = {i for i in assoc.track_ids if i is not None}
     next_id = 0
     track_ids: list[int] = []
-    for ti, track in enumerate(tqdm(assoc.tracks, desc="initialising", unit="object", file=sys.stderr, disable=not progress)):
+    for ti, track in enumerate(tqdm(assoc.tracks, desc="initialising", unit="object", file=sys.stderr,
+                                    disable=not progress)):
         refs = [(names[v], d) for v, d in sorted(track.items())]
         if len(track) < min_views:
-            result.unlocalized.append(Unlocalized(refs, f"seen in {len(track)} view(s), fewer than --min-views {min_views}"))
+            result.unlocalized.append(Unlocalized(refs,
+                                                  f"seen in {len(track)} view(s), fewer than --min-views {min_views}"))
             continue
         views_sorted = sorted(track)
         e = assoc.ellipsoids[ti] if ti < len(assoc.ellipsoids) else None  # the verification's fit, same solve
         if e is None:
             try:
-                e = initialize_ellipsoid([cams[v] for v in views_sorted], np.stack([ellipses[v][track[v]] for v in views_sorted]),
+                e = initialize_ellipsoid([cams[v] for v in views_sorted],
+                                         np.stack([ellipses[v][track[v]] for v in views_sorted]),
                                          camera_stack=stack.take(views_sorted))
             except GeometryError as exc:
                 result.unlocalized.append(Unlocalized(refs, f"initialisation failed: {exc}"))
@@ -203,17 +206,19 @@ def localize_detections(
     for start in tqdm(starts, desc="refining", unit="batch", file=sys.stderr, disable=not progress or len(starts) < 2):
         init_b, obs_b = initial[start:start + batch], observations[start:start + batch]
         flags = _first_pass_prior_flags(obs_b, shape_prior, shape_prior_mode)
-        part = refine_ellipsoids(init_b, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags, **solve)
+        part = refine_ellipsoids(init_b, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags,
+                                 **solve)
         redo = sorted(_needs_prior(part, flags, shape_prior))
         ell_b, cov_b, rms_b = list(part.ellipsoids), list(part.covariances), list(part.reprojection_rms_px)
         if redo and refine_poses:  # one joint graph: solve it again with the prior on the redone objects too
             flags = [f or i in redo for i, f in enumerate(flags)]
             start_e = [_plausible_start(init_b[i], shape_prior) if i in redo else ell_b[i] for i in range(len(init_b))]
-            part = refine_ellipsoids(start_e, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags, **solve)
+            part = refine_ellipsoids(start_e, obs_b, dict(cameras), shape_prior=shape_prior, shape_prior_objects=flags,
+                                     **solve)
             ell_b, cov_b, rms_b = list(part.ellipsoids), list(part.covariances), list(part.reprojection_rms_px)
         elif redo:  # independent objects: re-solve only those
-            again = refine_ellipsoids([_plausible_start(init_b[i], shape_prior) for i in redo], [obs_b[i] for i in redo],
-                                      dict(cameras), shape_prior=shape_prior, **solve)
+            again = refine_ellipsoids([_plausible_start(init_b[i], shape_prior) for i in redo],
+                                      [obs_b[i] for i in redo], dict(cameras), shape_prior=shape_prior, **solve)
             for k, i in enumerate(redo):
                 ell_b[i], cov_b[i], rms_b[i] = again.ellipsoids[k], again.covariances[k], again.reprojection_rms_px[k]
         refined_e += ell_b
@@ -225,7 +230,8 @@ def localize_detections(
         refs = [(names[v], d) for v, d in sorted(assoc.tracks[ti].items())]
         rms = float(refined_rms[k])
         if not np.isfinite(rms) or rms > MAX_ACCEPTED_RMS_PX:
-            result.unlocalized.append(Unlocalized(refs, "refinement failed: the ellipsoid no longer projects into all its views"))
+            result.unlocalized.append(Unlocalized(
+                refs, "refinement failed: the ellipsoid no longer projects into all its views"))
             continue
         radii = np.sort(refined_e[k].radii)
         if radii[0] < radii[2] / max_aspect:
@@ -243,7 +249,8 @@ def localize_detections(
     return result
 
 
-def _first_pass_prior_flags(observations: list[list[EllipseObservation]], prior: ShapePrior | None, mode: str) -> list[bool]:
+def _first_pass_prior_flags(observations: list[list[EllipseObservation]], prior: ShapePrior | None,
+                            mode: str) -> list[bool]:
     """Which objects carry the shape prior in the first solve: all (``"always"``), or those seen in two views."""
     if prior is None:
         return [False] * len(observations)
@@ -274,5 +281,6 @@ def _plausible_start(e: Ellipsoid, prior: ShapePrior) -> Ellipsoid:
 def _weak_flags(dets: Sequence[Detection], ellipses: np.ndarray, config: AssociationConfig) -> np.ndarray:
     """Weak flags of one view's detections (:func:`fusion.association.weak_detections`; no score / sigma: not weak)."""
     scores = np.array([np.nan if d.score is None else float(d.score) for d in dets], float)
-    sigmas = np.array([np.full(5, np.nan) if d.sigma is None else np.asarray(d.sigma, float) for d in dets], float).reshape(-1, 5)
+    sigmas = np.array([np.full(5, np.nan) if d.sigma is None else np.asarray(d.sigma, float) for d in dets],
+                      float).reshape(-1, 5)
     return weak_detections(scores, sigmas, ellipses, config)

@@ -33,7 +33,8 @@ def synthetic_scene(seed: int, n_objects: int, n_views: int, noise_px: float):
     side = int(np.ceil(n_objects ** (1 / 3)))
     idx = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n_objects]
     centers = (idx - idx.mean(axis=0)) * 0.12 + rng.uniform(-0.01, 0.01, size=(n_objects, 3))
-    objects = [Ellipsoid(c, rng.uniform(0.02, 0.04, 3), Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix())
+    objects = [Ellipsoid(c, rng.uniform(0.02, 0.04, 3),
+                         Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix())
                for c in centers]
     extent = float(np.max(np.linalg.norm(centers, axis=1))) + 0.04
     k = np.array([[1100.0, 0.0, 639.5], [0.0, 1100.0, 479.5], [0.0, 0.0, 1.0]])
@@ -103,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     report.update(_linearisation_us(objects, cameras, observations))
 
     t = time.perf_counter()
-    initial = [initialize_ellipsoid([cameras[o.view] for o in obs], np.stack([o.ellipse for o in obs])) for obs in observations]
+    initial = [initialize_ellipsoid([cameras[o.view] for o in obs], np.stack([o.ellipse for o in obs]))
+               for obs in observations]
     report["init_s"] = round(time.perf_counter() - t, 4)
 
     t = time.perf_counter()

@@ -79,13 +79,14 @@ def build_report(estimates: Sequence[Ellipsoid], estimate_ids: Sequence[int], gr
     rows = []
     for ei, gi in pairs:
         err = ellipsoid_errors(estimates[ei], ground_truth[gi])
+        ax = long_axis_error(estimates[ei], ground_truth[gi])
         rows.append({
             "id": int(estimate_ids[ei]), "gt_id": int(ground_truth_ids[gi]), "kind": kinds[gi],
             "shape_kind": err["shape_kind"],
             "position_error_cm": 100.0 * err["position_m"],
             "size_error_percent": 100.0 * err["size_frac"],
             "rotation_error_deg": None if err["rotation_rad"] is None else float(np.degrees(err["rotation_rad"])),
-            "long_axis_error_deg": None if (ax := long_axis_error(estimates[ei], ground_truth[gi])) is None else float(np.degrees(ax)),
+            "long_axis_error_deg": None if ax is None else float(np.degrees(ax)),
         })
     rows.sort(key=lambda r: r["gt_id"])
     matched_e = {ei for ei, _ in pairs}
@@ -111,7 +112,8 @@ def build_report(estimates: Sequence[Ellipsoid], estimate_ids: Sequence[int], gr
             by_kind[kind] = entry
         report["by_kind"] = by_kind
         report["by_kind_note"] = ("orientation is only observable for elongated kinds (median middle/largest radius "
-                                  f"< {ELONGATED_RATIO:g}); for near-round kinds the rotation error mostly reflects noise")
+                                  f"< {ELONGATED_RATIO:g}); for near-round kinds the rotation error mostly reflects "
+                                  "noise")
     return report
 
 
@@ -124,26 +126,33 @@ def report_markdown(report: dict, title: str = "3D localization report") -> str:
     m = report["mean"]
     lines = [f"# {title}", "",
              f"Matched {report['n_matched']} of {report['n_ground_truth']} ground-truth objects "
-             f"({report['n_estimated']} estimated; {len(report['misses'])} missed, {len(report['false_objects'])} false). "
+             f"({report['n_estimated']} estimated; {len(report['misses'])} missed, "
+             f"{len(report['false_objects'])} false). "
              f"Matching: {report['matching']['method']}, gated at {report['matching']['gate']}.", "",
-             "| | position error (cm) | size error (%) | rotation error (deg) | long-axis error (deg) |", "|---|---|---|---|---|",
+             "| | position error (cm) | size error (%) | rotation error (deg) | long-axis error (deg) |",
+             "|---|---|---|---|---|",
              f"| mean | {_fmt(m['position_error_cm'], '.3f')} | {_fmt(m['size_error_percent'], '.3f')} | "
              f"{_fmt(m['rotation_error_deg'], '.3f')} | {_fmt(m['long_axis_error_deg'], '.3f')} |", ""]
     if m["rotation_excluded_spheres"]:
         lines += [f"{m['rotation_excluded_spheres']} sphere(s) left out of the rotation mean (rotation undefined).", ""]
     if "by_kind" in report:
-        lines += ["## By kind", "", "| kind | n (matched / GT) | position (cm) | size (%) | rotation (deg) | long axis (deg) | orientation observable |",
+        lines += ["## By kind", "",
+                  "| kind | n (matched / GT) | position (cm) | size (%) | rotation (deg) | long axis (deg) "
+                  "| orientation observable |",
                   "|---|---|---|---|---|---|---|"]
         for kind, k in report["by_kind"].items():
             lines.append(f"| {kind} | {k['n']} / {k['n_ground_truth']} | {_fmt(k['position_error_cm'], '.3f')} | "
                          f"{_fmt(k['size_error_percent'], '.3f')} | {_fmt(k['rotation_error_deg'], '.3f')} | "
-                         f"{_fmt(k['long_axis_error_deg'], '.3f')} | {'yes' if k['orientation_observable'] else 'no (near-round)'} |")
+                         f"{_fmt(k['long_axis_error_deg'], '.3f')} | "
+                         f"{'yes' if k['orientation_observable'] else 'no (near-round)'} |")
         lines += ["", report["by_kind_note"] + ".", ""]
-    lines += ["## Per object", "", "| id | GT id | kind | shape | position (cm) | size (%) | rotation (deg) | long axis (deg) |",
+    lines += ["## Per object", "",
+              "| id | GT id | kind | shape | position (cm) | size (%) | rotation (deg) | long axis (deg) |",
               "|---|---|---|---|---|---|---|---|"]
     for r in report["objects"]:
-        lines.append(f"| {r['id']} | {r['gt_id']} | {r['kind'] or ''} | {r['shape_kind']} | {r['position_error_cm']:.3f} | "
-                     f"{r['size_error_percent']:.3f} | {_fmt(r['rotation_error_deg'], '.3f')} | {_fmt(r['long_axis_error_deg'], '.3f')} |")
+        lines.append(f"| {r['id']} | {r['gt_id']} | {r['kind'] or ''} | {r['shape_kind']} | "
+                     f"{r['position_error_cm']:.3f} | {r['size_error_percent']:.3f} | "
+                     f"{_fmt(r['rotation_error_deg'], '.3f')} | {_fmt(r['long_axis_error_deg'], '.3f')} |")
     if report["misses"]:
         lines += ["", f"Missed ground-truth ids: {', '.join(map(str, report['misses']))}"]
     if report["false_objects"]:

@@ -165,7 +165,8 @@ def serve_until_interrupted(viewer: WebViewer, prog: str) -> None:
     try:
         while viewer.process.poll() is None:
             time.sleep(0.2)
-        print(f"{prog}: warning: the web viewer stopped by itself (status {viewer.process.returncode})", file=sys.stderr)
+        print(f"{prog}: warning: the web viewer stopped by itself (status {viewer.process.returncode})",
+              file=sys.stderr)
     except KeyboardInterrupt:
         pass
     finally:

@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(bs):
             s, _ = augment_sample(raw[state["k"] % len(raw)], rng, cfg.model.image_size, params)
             state["k"] += 1
-            batch.append((image_to_tensor(s.image).to(dev), {k: v.to(dev) for k, v in make_target(s.boxes, s.ellipses).items()}))
+            batch.append((image_to_tensor(s.image).to(dev),
+                          {k: v.to(dev) for k, v in make_target(s.boxes, s.ellipses).items()}))
         return batch
 
     def step():

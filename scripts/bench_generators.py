@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
-        wall, cpu = _timed(lambda: fruit_scenes.generate_2d_split(Path(tmp) / "fruit", "train", args.fruit_images, args.seed))
+        wall, cpu = _timed(lambda: fruit_scenes.generate_2d_split(Path(tmp) / "fruit", "train", args.fruit_images,
+                                                                  args.seed))
         print(f"fruit: {args.fruit_images} images in {wall:.1f} s wall / {cpu:.1f} s CPU: "
               f"{args.fruit_images / wall:.1f} img/s wall, {args.fruit_images / cpu:.1f} img/s per core (CPU)")
         wall, cpu = _timed(lambda: soe.generate_soe_split(Path(tmp) / "soe", "train", args.soe_images, args.seed))
@@ -44,8 +45,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.soe_images / wall:.1f} img/s wall, {args.soe_images / cpu:.1f} img/s per core (CPU)")
 
     if args.full is not None:
-        wall, cpu = _timed(lambda: fruit_scenes.main(["--out", str(args.full / "fruit"), "--seed", "0", "--workers", "1"]))
-        print(f"full fruit set (3040 + 505 images, 24 x (3 + 10)-view 3D settings): {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU")
+        wall, cpu = _timed(lambda: fruit_scenes.main(["--out", str(args.full / "fruit"), "--seed", "0",
+                                                      "--workers", "1"]))
+        print(f"full fruit set (3040 + 505 images, 24 x (3 + 10)-view 3D settings): {wall / 60:.1f} min wall, "
+              f"{cpu / 60:.1f} min CPU")
         wall, cpu = _timed(lambda: soe.main(["--out", str(args.full / "soe"), "--seed", "0", "--workers", "1"]))
         print(f"full SOE set (15000 + 1500 images): {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU")
     return 0

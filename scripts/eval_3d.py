@@ -88,7 +88,8 @@ def seen_in_views(root: Path) -> dict[str, dict[int, set[str]]]:
     out: dict[str, dict[int, set[str]]] = defaultdict(lambda: defaultdict(set))
     for a in coco.annotations:
         if "object_id" not in a.raw:
-            raise InputError(str(path), f"annotations[{a.index}]", "object_id", "missing (needed to tell objects apart)")
+            raise InputError(str(path), f"annotations[{a.index}]", "object_id",
+                             "missing (needed to tell objects apart)")
         setting, _, image = names[a.image_id].partition("/")
         out[setting][json_integer(a.raw["object_id"], str(path), f"annotations[{a.index}]", "object_id")].add(image)
     return out
@@ -151,7 +152,8 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     result = localize_detections(cameras, dets, min_views=2, use_sigma=use_sigma, refine_poses=False)
     seconds = time.perf_counter() - t0
     index = {r.id: i for i, r in enumerate(gt_records)}
-    listed = {n: [index[g] for g, views in seen.items() if n in views and g in index] for n in cameras} if seen else None
+    listed = ({n: [index[g] for g, views in seen.items() if n in views and g in index] for n in cameras}
+              if seen else None)
     truth = label_detections(cameras, {n: np.array([d.ellipse for d in ds]).reshape(-1, 5) for n, ds in dets.items()},
                              [r.ellipsoid for r in gt_records], listed)
     correct, placed, associable = association_precision_recall(result, truth)
@@ -216,8 +218,8 @@ def markdown(doc: dict) -> str:
              f"Command: `{doc['command']}`", "",
              "Weights: " + ", ".join(f"`{w}` (sha256 {h})" for w, h in doc["weights_sha256"].items()), "",
              "| Method | rotation (deg) | position (cm) | size (%) | long axis, elongated kinds (deg) | recall | "
-             "found of those seen in all views | false objects (total / per setting) | association precision / recall | "
-             "matched / GT | spheres left out |",
+             "found of those seen in all views | false objects (total / per setting) "
+             "| association precision / recall | matched / GT | spheres left out |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["rows"]:
         s = r["summary"]
@@ -234,17 +236,19 @@ def markdown(doc: dict) -> str:
     lines += ["", f"{doc['n_settings']} settings per row. Errors are pooled over the matched objects of all settings "
               "(Hungarian on centre distance, gated at 2 x the GT mean radius: fusion/report.py, as `localize --gt`). "
               "Rotation: spheres (three GT radii within 5 %) left out. Recall: matched GT objects among those the "
-              "scene set's annotations.json lists in >= 2 views (visible fraction >= 0.3, >= 10 visible px); found of those "
-              "seen in all views: the same among the objects it lists in every view. "
+              "scene set's annotations.json lists in >= 2 views (visible fraction >= 0.3, >= 10 visible px); "
+              "found of those seen in all views: the same among the objects it lists in every view. "
               "False objects: estimates matched to no GT object.", ""]
     for r in doc["rows"]:
         s = r["summary"]
         lines += [f"## {r['label']}: per kind", "",
-                  "| kind | n (matched / GT) | position (cm) | size (%) | rotation (deg) | long axis (deg) | elongated |",
+                  "| kind | n (matched / GT) | position (cm) | size (%) | rotation (deg) | long axis (deg) "
+                  "| elongated |",
                   "|---|---|---:|---:|---:|---:|---|"]
         for kind, k in s["by_kind"].items():
             lines.append(f"| {kind} | {k['n']} / {k['n_ground_truth']} | {_f(k['position_error_cm'], '.2f')} | "
-                         f"{_f(k['size_error_percent'])} | {_f(k['rotation_error_deg'])} | {_f(k['long_axis_error_deg'])} | "
+                         f"{_f(k['size_error_percent'])} | {_f(k['rotation_error_deg'])} | "
+                         f"{_f(k['long_axis_error_deg'])} | "
                          f"{'yes' if k['elongated'] else 'no (orientation mostly noise)'} |")
         lines += ["", f"{s['n_matched_seen_in_fewer_views']} matched object(s) were listed in fewer than 2 views; "
                   f"pipeline time {s['pipeline_s']:.1f} s (detection excluded).", ""]
@@ -310,8 +314,9 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
     doc = {"command": command_line(), "score_thresh": args.score_thresh,
            "weights_sha256": {w: sha256_prefix(w) for w in (args.weights, args.baseline_weights) if w},
-           "n_settings": len(settings["scenes"]), "paper": {k: dict(zip(("rotation_error_deg", "position_error_cm",
-                                                                         "size_error_percent"), v)) for k, v in PAPER_3D.items()},
+           "n_settings": len(settings["scenes"]),
+           "paper": {k: dict(zip(("rotation_error_deg", "position_error_cm", "size_error_percent"), v))
+                     for k, v in PAPER_3D.items()},
            "rows": rows}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, help="Ellipse R-CNN weights (.safetensors with its .json)")
     p.add_argument("--set", required=True, help="COCO+ellipse annotations.json of the test set")
-    p.add_argument("--preset", choices=sorted(DATASETS), default="sof", help="the paper's ranges and table (default sof)")
+    p.add_argument("--preset", choices=sorted(DATASETS), default="sof",
+                   help="the paper's ranges and table (default sof)")
     p.add_argument("--method", default="ellipse_rcnn", choices=[k for k in ROW_KEYS if k != "mask_rcnn_visible"],
                    help="the paper's row to compare with (default ellipse_rcnn)")
     p.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")
@@ -56,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--max-images", type=int, default=None, help="only the first N images (smoke tests)")
-    p.add_argument("--calib-iou", type=float, default=0.7, help="ellipse IoU for the sigma calibration match (default 0.7)")
+    p.add_argument("--calib-iou", type=float, default=0.7,
+                   help="ellipse IoU for the sigma calibration match (default 0.7)")
     return p
 
 
@@ -98,8 +100,10 @@ def markdown(doc: dict) -> str:
               "|---|---:|---:|---:|---:|---:|---:|"]
     for name, s in c["per_parameter"].items():
         unit = "rad" if name == "theta" else "px"
-        lines.append(f"| {name} | {s['n']} | {_f(None if s['within_1sigma'] is None else 100 * s['within_1sigma'])} % | "
-                     f"{_f(None if s['within_2sigma'] is None else 100 * s['within_2sigma'])} % | {_f(s['median_z'], '.3f')} | "
+        lines.append(f"| {name} | {s['n']} | "
+                     f"{_f(None if s['within_1sigma'] is None else 100 * s['within_1sigma'])} % | "
+                     f"{_f(None if s['within_2sigma'] is None else 100 * s['within_2sigma'])} % | "
+                     f"{_f(s['median_z'], '.3f')} | "
                      f"{_f(s['median_abs_error'], '.3g')} {unit} | {_f(s['median_sigma'], '.3g')} {unit} |")
     for dist in ("laplace", "gaussian"):
         r = ref[dist]
@@ -135,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
            "n_images": len(records), "n_ground_truth": int(sum(len(v) for v in gt.ellipses.values())),
            "n_predictions": len(results), "device": str(det.device), "torch_threads": torch.get_num_threads(),
            "batch_size": args.batch_size, "ms_per_image": 1000.0 * predict_s / max(len(records), 1),
-           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "method": args.method, "paper": paper_row(args.preset, args.method),
+           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "method": args.method,
+           "paper": paper_row(args.preset, args.method),
            "sigma_calibration": calib}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

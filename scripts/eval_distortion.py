@@ -39,7 +39,8 @@ def distorted_scene(scene: Path, out: Path, dist: np.ndarray) -> tuple[Path, Pat
 
 
 def run(views: Path, poses: Path, gt: Path, out: Path, scale_args: list[str]) -> dict:
-    code = localize(["--views", str(views), "--poses", str(poses), "--gt", str(gt), "--out", str(out), "--quiet", *scale_args])
+    code = localize(["--views", str(views), "--poses", str(poses), "--gt", str(gt), "--out", str(out), "--quiet",
+                     *scale_args])
     if code != 0:
         raise SystemExit(f"localize failed on {poses} (exit {code})")
     return json.loads((out / "report.json").read_text())
@@ -49,7 +50,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="examples/orchard_scene")
     ap.add_argument("--out", default="runs/distortion")
-    ap.add_argument("--dist", type=float, nargs=4, default=[-0.25, 0.08, 0.001, -0.001], metavar=("K1", "K2", "P1", "P2"))
+    ap.add_argument("--dist", type=float, nargs=4, default=[-0.25, 0.08, 0.001, -0.001],
+                    metavar=("K1", "K2", "P1", "P2"))
     args = ap.parse_args()
     scene, out = Path(args.scene), Path(args.out)
     if out.exists():
@@ -59,8 +61,10 @@ def main() -> None:
     a, b = list(cams)[:2]
     known = ["--known-distance", a, b, repr(float(np.linalg.norm(cams[a].center - cams[b].center)))]
     rows = [("pinhole images, poses.json", run(scene, scene / "poses.json", scene / "gt.json", out / "pinhole", [])),
-            ("distorted, COLMAP OPENCV (undistorted)", run(out / "scene", sparse, scene / "gt.json", out / "undistorted", known)),
-            ("distorted, lens ignored (PINHOLE)", run(out / "scene", ignored, scene / "gt.json", out / "ignored", known))]
+            ("distorted, COLMAP OPENCV (undistorted)",
+             run(out / "scene", sparse, scene / "gt.json", out / "undistorted", known)),
+            ("distorted, lens ignored (PINHOLE)",
+             run(out / "scene", ignored, scene / "gt.json", out / "ignored", known))]
     print(f"lens k1 k2 p1 p2 = {args.dist}")
     print("| run | fruit found | false | position (cm) | size (%) |")
     print("|---|---|---|---|---|")

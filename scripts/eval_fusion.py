@@ -58,8 +58,9 @@ from quadric_slam.scene_io import Detection, atomic_write_json, atomic_write_tex
 from eval.fusion_scenes import make_scene
 
 
-def simulate_detections(cameras: dict[str, Camera], gt: list[Ellipsoid], rng: np.random.Generator, noise_px: float = 0.0,
-                        miss_rate: float = 0.0, false_rate: float = 0.0) -> tuple[dict[str, list[Detection]], dict[str, np.ndarray]]:
+def simulate_detections(cameras: dict[str, Camera], gt: list[Ellipsoid], rng: np.random.Generator,
+                        noise_px: float = 0.0, miss_rate: float = 0.0,
+                        false_rate: float = 0.0) -> tuple[dict[str, list[Detection]], dict[str, np.ndarray]]:
     """Detections (no object_id) and their true object index per view (-1: false positive)."""
     dets, truth = {}, {}
     for name, cam in cameras.items():
@@ -139,7 +140,8 @@ def factory_scenes(n: int, n_views: int, n_objects: int = 40):
 
 
 def narrow_scenes(n: int, n_views: int, fruit: bool, seed0: int = 5000):
-    """Narrow-baseline scenes (views in a 30-45 deg cone): fruit clusters at 128 px, or 40 touching objects at 640 x 480.
+    """Narrow-baseline scenes (views in a 30-45 deg cone): fruit clusters at 128 px, or 40 touching objects at
+    640 x 480.
 
     The cone angle and, for fruit, the cluster size (8-20) are drawn per scene from ``seed0 + index``;
     the 3- and 10-view sets of one index share the cluster.
@@ -204,29 +206,40 @@ def markdown(summaries: list[dict], sources: dict, command: str) -> str:
     lines = ["# Multi-view fusion: association and 3D accuracy", "",
              f"Command: `{command}`", "",
              "Pipeline: geometric cross-view association (no object_id, no appearance) -> closed-form dual-quadric "
-             "initialisation -> joint GTSAM refinement (Huber, sigma 1 px), via `fusion.pipeline.localize_detections`.", "",
+             "initialisation -> joint GTSAM refinement (Huber, sigma 1 px), via "
+             "`fusion.pipeline.localize_detections`.", "",
              "Data: " + "; ".join(f"{k}: {v}" for k, v in sources.items()) + ".", "",
-             "| set | scenes | det./scene | found (seen in all views) | found (seen in >= 3 views) | dropped as implausible | "
-             "matched / GT | false objects | assoc. precision | assoc. recall | position (mm) | size (%) | rotation (deg) | s / scene |",
+             "| set | scenes | det./scene | found (seen in all views) | found (seen in >= 3 views) "
+             "| dropped as implausible | matched / GT | false objects | assoc. precision | assoc. recall "
+             "| position (mm) | size (%) | rotation (deg) | s / scene |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
-        lines.append(f"| {s['set']} | {s['scenes']} | {s['detections_per_scene']:.0f} | {s['found_of_seen_in_all']} / {s['seen_in_all_views']} | "
+        lines.append(f"| {s['set']} | {s['scenes']} | {s['detections_per_scene']:.0f} | "
+                     f"{s['found_of_seen_in_all']} / {s['seen_in_all_views']} | "
                      f"{s['found_of_seen_in_3']} / {s['seen_in_3']} | {s['dropped_implausible']} | "
                      f"{s['matched']} / {s['objects_gt']} | {s['false_objects']} | {s['association_precision']:.4f} | "
-                     f"{s['association_recall']:.4f} | {_f(s['mean_position_error_mm'], '.4f')} | {_f(s['mean_size_error_percent'], '.4f')} | "
+                     f"{s['association_recall']:.4f} | {_f(s['mean_position_error_mm'], '.4f')} | "
+                     f"{_f(s['mean_size_error_percent'], '.4f')} | "
                      f"{_f(s['mean_rotation_error_deg'], '.4f')} | {s['seconds_per_scene']:.2f} |")
-    lines += ["", "Rotation: mean over objects whose GT radii are not all within 5 % (spheres left out; counts in the JSON). "
-              "Position/size/rotation errors are means over matched objects (Hungarian on centre distance, gate 2x GT mean radius).", ""]
+    lines += ["", "Rotation: mean over objects whose GT radii are not all within 5 % "
+              "(spheres left out; counts in the JSON). "
+              "Position/size/rotation errors are means over matched objects "
+              "(Hungarian on centre distance, gate 2x GT mean radius).", ""]
     for s in summaries:
         if "by_kind" in s:
-            lines += [f"## {s['set']}: by kind", "", "| kind | n | elongated (orientation observable) | position (mm) | size (%) | rotation (deg) | long-axis (deg) |",
+            lines += [f"## {s['set']}: by kind", "",
+                      "| kind | n | elongated (orientation observable) | position (mm) | size (%) | rotation (deg) "
+                      "| long-axis (deg) |",
                       "|---|---|---|---|---|---|---|"]
             for k, v in s["by_kind"].items():
-                lines.append(f"| {k} | {v['n']} | {'yes' if v['elongated'] else 'no'} | {v['mean_position_error_mm']:.4f} | "
-                             f"{v['mean_size_error_percent']:.4f} | {_f(v['mean_rotation_error_deg'], '.4f')} | {_f(v['mean_long_axis_error_deg'], '.4f')} |")
-            lines += ["", "With noisy ellipses the near-round kinds' rotation error mostly measures noise: their axis gaps "
-                      "(6-8 %) are below a pixel at this image size, so only the elongated kinds' orientation is observable; and the "
-                      "paper's rotation error also counts the spin about the long axis, set by the small gap between the two shorter radii, "
+                lines.append(f"| {k} | {v['n']} | {'yes' if v['elongated'] else 'no'} | "
+                             f"{v['mean_position_error_mm']:.4f} | {v['mean_size_error_percent']:.4f} | "
+                             f"{_f(v['mean_rotation_error_deg'], '.4f')} | "
+                             f"{_f(v['mean_long_axis_error_deg'], '.4f')} |")
+            lines += ["", "With noisy ellipses the near-round kinds' rotation error mostly measures noise: "
+                      "their axis gaps (6-8 %) are below a pixel at this image size, so only the elongated kinds' "
+                      "orientation is observable; and the paper's rotation error also counts the spin about the long "
+                      "axis, set by the small gap between the two shorter radii, "
                       "so the long-axis error is the observable part for elongated fruit.", ""]
     return "\n".join(lines) + "\n"
 
@@ -240,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(ROOT / "results" / "fusion_eval"))
     p.add_argument("--narrow-scenes", type=int, default=12, help="scenes per narrow-baseline set (0: none)")
     p.add_argument("--shape-prior-mode", choices=("auto", "always", "off"), default="auto",
-                   help="the pipeline's shape prior: 'auto' (default), 'always' (on every object: measures its cost), 'off'")
+                   help="the pipeline's shape prior: 'auto' (default), 'always' (on every object: measures its cost), "
+                        "'off'")
     p.add_argument("--only", default=None,
                    help="comma-separated set-name prefixes to run, e.g. '(n' for the narrow sets only (default: all)")
     args = p.parse_args(argv)
@@ -251,9 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     have_fruit = not args.synthetic and (data / "scenes3d_3view").is_dir() and (data / "scenes3d_10view").is_dir()
     if have_fruit:
         plans.append(("(a) fruit 3-view, exact", lambda: fruit_scenes(data / "scenes3d_3view", args.scenes), {}))
-        plans.append(("(b) fruit 10-view, 1 px + 10 % miss + 10 % FP", lambda: fruit_scenes(data / "scenes3d_10view", args.scenes), noisy))
-        sources["fruit"] = f"{data}/scenes3d_3view and scenes3d_10view (eval/fruit_scenes.py; 128x128, 8-20 fruit), first {args.scenes} settings"
-        plans.append(("(b) same, --min-views 3", lambda: fruit_scenes(data / "scenes3d_10view", args.scenes), {**noisy, "min_views": 3}))
+        plans.append(("(b) fruit 10-view, 1 px + 10 % miss + 10 % FP",
+                      lambda: fruit_scenes(data / "scenes3d_10view", args.scenes), noisy))
+        sources["fruit"] = (f"{data}/scenes3d_3view and scenes3d_10view (eval/fruit_scenes.py; 128x128, 8-20 fruit), "
+                            f"first {args.scenes} settings")
+        plans.append(("(b) same, --min-views 3", lambda: fruit_scenes(data / "scenes3d_10view", args.scenes),
+                      {**noisy, "min_views": 3}))
     plans.append(("(a') factory 3-view, exact", lambda: factory_scenes(args.scenes, 3), {}))
     plans.append(("(b') factory 10-view, 1 px + 10 % miss + 10 % FP", lambda: factory_scenes(args.scenes, 10), noisy))
     plans.append(("(b') same, --min-views 3", lambda: factory_scenes(args.scenes, 10), {**noisy, "min_views": 3}))
@@ -261,11 +278,13 @@ def main(argv: list[str] | None = None) -> int:
     nn = args.narrow_scenes
     if nn > 0:
         plans.append(("(n1) narrow fruit 3-view, exact", lambda: narrow_scenes(nn, 3, True), {}))
-        plans.append(("(n2) narrow fruit 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, True), noisy))
+        plans.append(("(n2) narrow fruit 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, True),
+                      noisy))
         plans.append(("(n3) narrow touching 3-view, exact", lambda: narrow_scenes(nn, 3, False), {}))
-        plans.append(("(n4) narrow touching 10-view, 1 px + 10 % miss + 10 % FP", lambda: narrow_scenes(nn, 10, False), noisy))
-        sources["narrow"] = (f"eval/fusion_scenes.py cone_cameras (30-45 deg cone), {nn} scenes per set: touching fruit "
-                             "clusters (8-20, fruit kinds, 128x128) and 40 touching objects (640x480)")
+        plans.append(("(n4) narrow touching 10-view, 1 px + 10 % miss + 10 % FP",
+                      lambda: narrow_scenes(nn, 10, False), noisy))
+        sources["narrow"] = (f"eval/fusion_scenes.py cone_cameras (30-45 deg cone), {nn} scenes per set: "
+                             "touching fruit clusters (8-20, fruit kinds, 128x128) and 40 touching objects (640x480)")
     if args.only:
         prefixes = [x.strip() for x in args.only.split(",") if x.strip()]
         plans = [pl for pl in plans if any(pl[0].startswith(x) for x in prefixes)]
@@ -276,11 +295,15 @@ def main(argv: list[str] | None = None) -> int:
         runs = [run_scene(c, g, k, ids, rng, prior=prior, **noise) for _, c, g, k, ids in scenes()]
         s = summarise(name, runs)
         summaries.append(s)
-        print(f"{name}: found {s['found_of_seen_in_all']}/{s['seen_in_all_views']} (>=3 views {s['found_of_seen_in_3']}/{s['seen_in_3']}), "
-              f"false {s['false_objects']}, implausible {s['dropped_implausible']}, precision {s['association_precision']:.4f}, "
+        print(f"{name}: found {s['found_of_seen_in_all']}/{s['seen_in_all_views']} "
+              f"(>=3 views {s['found_of_seen_in_3']}/{s['seen_in_3']}), "
+              f"false {s['false_objects']}, implausible {s['dropped_implausible']}, "
+              f"precision {s['association_precision']:.4f}, "
               f"recall {s['association_recall']:.4f}, position {_f(s['mean_position_error_mm'], '.4f')} mm, "
-              f"size {_f(s['mean_size_error_percent'], '.4f')} %, rotation {_f(s['mean_rotation_error_deg'], '.4f')} deg", flush=True)
-    command = ".venv/bin/python scripts/eval_fusion.py" + (" " + " ".join(argv) if argv else " " + " ".join(sys.argv[1:])).rstrip()
+              f"size {_f(s['mean_size_error_percent'], '.4f')} %, "
+              f"rotation {_f(s['mean_rotation_error_deg'], '.4f')} deg", flush=True)
+    command = ".venv/bin/python scripts/eval_fusion.py" + (" " + " ".join(argv) if argv
+                                                           else " " + " ".join(sys.argv[1:])).rstrip()
     out = Path(args.out)
     atomic_write_json(out.with_suffix(".json"), {"sources": sources, "summaries": summaries})
     atomic_write_text(out.with_suffix(".md"), markdown(summaries, sources, command.strip()))

@@ -37,7 +37,8 @@ from eval.fusion_scenes import make_scene
 
 
 def perturb_pose(c2w: np.ndarray, rng: np.random.Generator, trans_m: float, rot_deg: float) -> np.ndarray:
-    """``camera_to_world`` moved by ``trans_m`` m and rotated by ``rot_deg`` degrees (random directions, camera frame)."""
+    """``camera_to_world`` moved by ``trans_m`` m and rotated by ``rot_deg`` degrees (random directions, camera
+    frame)."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     step = rng.normal(size=3)
@@ -112,13 +113,15 @@ def markdown(rows: list[dict], command: str, trans_m: float, rot_deg: float) -> 
     lines = ["# `--refine-poses` with noisy camera poses", "", f"Command: `{command}`", "",
              f"Every view's pose moved by {1000 * trans_m:g} mm and rotated by {rot_deg:g} deg (random directions); "
              "the same detections and noisy poses for both runs; 10 views per scene.", "",
-             "| set | poses | found / GT | position (mm) | size (%) | rotation (deg) | camera error before (mm / deg) | "
-             "camera error after (mm / deg) | s / scene |", "|---|---|---|---|---|---|---|---|---|"]
+             "| set | poses | found / GT | position (mm) | size (%) | rotation (deg) "
+             "| camera error before (mm / deg) | camera error after (mm / deg) | s / scene |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['set']} | {'refined' if r['refine_poses'] else 'fixed'} | {r['found']} / {r['gt']} | "
                      f"{r['position_mm']:.3f} | {r['size_percent']:.3f} | {r['rotation_deg']:.2f} | "
                      f"{r['camera_translation_mm_before']:.2f} / {r['camera_rotation_deg_before']:.3f} | "
-                     f"{r['camera_translation_mm_after']:.2f} / {r['camera_rotation_deg_after']:.3f} | {r['seconds_per_scene']:.2f} |")
+                     f"{r['camera_translation_mm_after']:.2f} / {r['camera_rotation_deg_after']:.3f} | "
+                     f"{r['seconds_per_scene']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -136,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
             rows += run_set(kind, args.scenes, noise, args.trans_noise, args.rot_noise_deg, args.seed)
             for r in rows[-2:]:
                 print(f"{r['set']}, {'refined' if r['refine_poses'] else 'fixed'} poses: found {r['found']}/{r['gt']}, "
-                      f"position {r['position_mm']:.3f} mm, size {r['size_percent']:.3f} %, rotation {r['rotation_deg']:.2f} deg, "
+                      f"position {r['position_mm']:.3f} mm, size {r['size_percent']:.3f} %, "
+                      f"rotation {r['rotation_deg']:.2f} deg, "
                       f"cameras {r['camera_translation_mm_before']:.2f} -> {r['camera_translation_mm_after']:.2f} mm, "
                       f"{r['camera_rotation_deg_before']:.3f} -> {r['camera_rotation_deg_after']:.3f} deg", flush=True)
     command = ".venv/bin/python scripts/eval_refine_poses.py " + " ".join(sys.argv[1:] if argv is None else argv)

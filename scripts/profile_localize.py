@@ -2,7 +2,8 @@
 
 Usage::
 
-    .venv/bin/python scripts/profile_localize.py [--size 1000x20] [--timer cpu|wall] [--out results/profile_localize_1000x20.md]
+    .venv/bin/python scripts/profile_localize.py [--size 1000x20] [--timer cpu|wall]
+        [--out results/profile_localize_1000x20.md]
 
 Runs :func:`fusion.pipeline.localize_detections` once in-process on the benchmark's scene
 (``eval/fusion_scenes.py``: a touching cluster, 640 x 480 views, exact ellipses plus 0.5 px
@@ -42,13 +43,16 @@ PHASES = {
     "  per-view Hungarian re-assignment": ("fusion/association.py", "reassign_per_view"),
     "  full-ellipsoid verification": ("fusion/verification.py", "verify"),
     "    of which the first fits of all tracks (batched per view count)": ("fusion/verification.py", "fit_all"),
-    "closed-form solves, batched (the verification's first fits)": ("fusion/initialization.py", "initialize_ellipsoids_common"),
-    "closed-form solves, one track each (repairs, merges, tracks off the common path)": ("fusion/initialization.py", "initialize_ellipsoid"),
+    "closed-form solves, batched (the verification's first fits)": ("fusion/initialization.py",
+                                                                    "initialize_ellipsoids_common"),
+    "closed-form solves, one track each (repairs, merges, tracks off the common path)": ("fusion/initialization.py",
+                                                                                         "initialize_ellipsoid"),
     "GTSAM refinement (all)": ("quadric_slam/graph.py", "refine_ellipsoids"),
     "  building the graph (object factors)": ("quadric_slam/graph.py", "_object_factors"),
     "  Levenberg-Marquardt (C++ and the Python factors)": ("~", "<built-in method gtsam.gtsam.optimize>"),
     "    factor callbacks (one per object and evaluation)": ("quadric_slam/quadric_factor.py", "error"),
-    "    of which vectorised evaluations (one per 32-object batch and pass)": ("quadric_slam/quadric_factor.py", "_evaluate"),
+    "    of which vectorised evaluations (one per 32-object batch and pass)": ("quadric_slam/quadric_factor.py",
+                                                                              "_evaluate"),
     "  marginal covariances": ("quadric_slam/graph.py", "_covariances"),
     "  final reprojection RMS": ("quadric_slam/graph.py", "_reprojection_rms"),
 }
@@ -73,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="Markdown file to write (default: print only)")
     p.add_argument("--timer", choices=("cpu", "wall"), default="cpu",
-                   help="what the profile counts: this process's CPU time (default; less sensitive to other processes) or wall time")
+                   help="what the profile counts: this process's CPU time (default; less sensitive to other "
+                        "processes) or wall time")
     args = p.parse_args(argv)
     n_obj, n_views = (int(x) for x in args.size.lower().split("x"))
     scene = make_scene(args.seed, n_objects=n_obj, n_views=n_views, width=640, height=480, noise_px=0.5)

@@ -28,7 +28,8 @@ def random_ellipses_and_visible_boxes(n: int, seed: int = 0) -> tuple[torch.Tens
     fx[:, 1] = np.maximum(fx[:, 1], fx[:, 0] + 0.02)
     fy[:, 1] = np.maximum(fy[:, 1], fy[:, 0] + 0.02)
     w, h = bb[:, 2] - bb[:, 0], bb[:, 3] - bb[:, 1]
-    boxes = np.stack([bb[:, 0] + fx[:, 0] * w, bb[:, 1] + fy[:, 0] * h, bb[:, 0] + fx[:, 1] * w, bb[:, 1] + fy[:, 1] * h], 1)
+    boxes = np.stack([bb[:, 0] + fx[:, 0] * w, bb[:, 1] + fy[:, 0] * h, bb[:, 0] + fx[:, 1] * w,
+                      bb[:, 1] + fy[:, 1] * h], 1)
     return torch.from_numpy(e), torch.from_numpy(boxes)
 
 
@@ -95,7 +96,8 @@ def test_rho_treats_plus_and_minus_half_pi_as_equal():
 @given(st.floats(-3, 3), st.floats(-0.5, 0.5), st.integers(-3, 3))
 def test_rho_is_the_axis_angle_difference_modulo_pi(pred, target, k):
     r = float(angle_residual(torch.tensor(pred, dtype=torch.float64), torch.tensor(target, dtype=torch.float64)))
-    r_shift = float(angle_residual(torch.tensor(pred + k, dtype=torch.float64), torch.tensor(target, dtype=torch.float64)))
+    r_shift = float(angle_residual(torch.tensor(pred + k, dtype=torch.float64),
+                                   torch.tensor(target, dtype=torch.float64)))
     assert abs(r) <= 0.5 + 1e-12
     assert r == pytest.approx(r_shift, abs=1e-9) or abs(abs(r) - 0.5) < 1e-9
     # r and pred - target differ by an integer (an angle difference of a multiple of pi)
@@ -152,7 +154,8 @@ def test_square_roi_align_zeroes_features_outside_the_visible_box():
     # the maps are RoIAlign over Q at 14x14 (1 sample per bin) and 7x7 (2x2 samples per bin)
     from torchvision.ops import roi_align
     torch.testing.assert_close(g14, roi_align(feats["0"], [sq], 14, spatial_scale=0.25, sampling_ratio=1))
-    torch.testing.assert_close(g7, roi_align(feats["0"], [sq], 7, spatial_scale=0.25, sampling_ratio=2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(g7, roi_align(feats["0"], [sq], 7, spatial_scale=0.25, sampling_ratio=2),
+                               atol=1e-5, rtol=0)
 
 
 def test_occlusion_targets_are_the_ellipse_cropped_to_the_visible_box():

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from detector.image_io import MAX_IMAGE_PIXELS, decode_image_rgb, distort_image, header_size, read_image_rgb, undistort_image
+from detector.image_io import (MAX_IMAGE_PIXELS, decode_image_rgb, distort_image, header_size, read_image_rgb,
+                               undistort_image)
 from quadric_slam.camera import Camera
 from quadric_slam.colmap_io import save_colmap_text
 from quadric_slam.errors import InputError

@@ -32,7 +32,8 @@ def render_scene(rng: np.random.Generator, ellipses: np.ndarray) -> tuple[np.nda
     """RGB uint8 image and the visible masks (N, H, W) of ``ellipses`` drawn in order."""
     img = (rng.normal(90, 12, (SIZE, SIZE, 3))).clip(0, 255)
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.5)
-    full = np.stack([rasterize_ellipse(e, SIZE, SIZE) for e in ellipses]) if len(ellipses) else np.zeros((0, SIZE, SIZE), bool)
+    full = (np.stack([rasterize_ellipse(e, SIZE, SIZE) for e in ellipses]) if len(ellipses)
+            else np.zeros((0, SIZE, SIZE), bool))
     visible = full.copy()
     for k in range(len(ellipses)):
         visible[:k] &= ~full[k]

@@ -42,7 +42,8 @@ def test_sigma_calibration_recovers_gaussian_and_laplace_shares():
         gts.append(e)
     gt = parse_ground_truth(_coco(gts))
     sigma = np.array([0.8, 0.6, 0.5, 0.4, 0.02])
-    for dist, draw in (("gaussian", lambda s: rng.normal(0, s)), ("laplace", lambda s: rng.laplace(0, s / math.sqrt(2)))):
+    for dist, draw in (("gaussian", lambda s: rng.normal(0, s)),
+                       ("laplace", lambda s: rng.laplace(0, s / math.sqrt(2)))):
         results = []
         for iid, e in zip(gt.image_ids, gts):
             noisy = e + draw(np.broadcast_to(sigma, e.shape))

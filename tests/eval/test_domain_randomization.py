@@ -74,9 +74,11 @@ def test_missing_real_folder_falls_back_to_procedural(tmp_path):
 
 def test_shadow_rays_find_the_occluder():
     prims = Primitives(np.array([[0.0, 0.0, 0.2]]), np.full((1, 3), 0.05), np.eye(3)[None],
-                       leaf_centers=np.array([[0.3, 0.0, 0.2]]), leaf_e1=np.array([[1.0, 0, 0]]), leaf_e2=np.array([[0, 1.0, 0]]),
+                       leaf_centers=np.array([[0.3, 0.0, 0.2]]), leaf_e1=np.array([[1.0, 0, 0]]),
+                       leaf_e2=np.array([[0, 1.0, 0]]),
                        leaf_half_length=np.array([0.05]), leaf_half_width=np.array([0.03]),
-                       capsule_p0=np.array([[-0.5, 0.3, 0.3]]), capsule_p1=np.array([[0.5, 0.3, 0.3]]), capsule_radius=np.array([0.02]))
+                       capsule_p0=np.array([[-0.5, 0.3, 0.3]]), capsule_p1=np.array([[0.5, 0.3, 0.3]]),
+                       capsule_radius=np.array([0.02]))
     pts = np.array([[0, 0, 0], [0.2, 0, 0], [0, 0, 0.4], [0.3, 0.01, 0], [0.0, 0.3, 0.0], [0.0, 0.3, 0.5]])
     np.testing.assert_array_equal(shadowed(pts, [0, 0, 1], prims), [True, False, False, True, True, False])
     # a point's own primitive never shadows it
@@ -88,7 +90,8 @@ def _lone_fruit(leaf_above: bool):
     rng = np.random.default_rng(0)
     cluster = fs.sample_cluster(rng, 6, 6)
     n = 1
-    leaf = dict(leaf_centers=np.array([[0.0, 0.0, 0.3]]), leaf_e1=np.array([[1.0, 0, 0]]), leaf_e2=np.array([[0, 1.0, 0]]),
+    leaf = dict(leaf_centers=np.array([[0.0, 0.0, 0.3]]), leaf_e1=np.array([[1.0, 0, 0]]),
+                leaf_e2=np.array([[0, 1.0, 0]]),
                 leaf_half_length=np.array([0.2]), leaf_half_width=np.array([0.1])) if leaf_above else {}
     prims = Primitives(np.zeros((1, 3)), np.array([[0.05, 0.048, 0.046]]), np.eye(3)[None], **leaf)
     import dataclasses
@@ -130,7 +133,8 @@ def test_domain_randomized_set_is_deterministic_and_keeps_the_geometry(tmp_path,
     # same fruit and cameras as the default set; only the look and the extra leaves differ
     sa, sc = (json.loads((tmp_path / r / "train/scenes.json").read_text()) for r in "ac")
     assert sa["scenes"][0]["ellipsoids"] == sc["scenes"][0]["ellipsoids"]
-    assert [v["camera_to_world"] for v in sa["scenes"][0]["views"]] == [v["camera_to_world"] for v in sc["scenes"][0]["views"]]
+    assert ([v["camera_to_world"] for v in sa["scenes"][0]["views"]]
+            == [v["camera_to_world"] for v in sc["scenes"][0]["views"]])
     assert a["scenes3d_2view/setting_00/gt.json"] == c["scenes3d_2view/setting_00/gt.json"]
 
 

@@ -50,7 +50,8 @@ def test_paper_numbers_average_as_printed():
         assert abs(np.mean(ap[:10]) - ap[10]) < 0.06 and abs(np.mean(mr[:10]) - mr[10]) < 0.06
     gain_ap = PAPER_FDDB["ellipse_rcnn_minus_r"][0][10] - PAPER_FDDB["ellipse_rcnn_minus"][0][10]
     gain_mr = PAPER_FDDB["ellipse_rcnn_minus_r"][1][10] - PAPER_FDDB["ellipse_rcnn_minus"][1][10]
-    assert gain_ap == pytest.approx(PAPER_R_GAIN["AP_theta_star"]) and gain_mr == pytest.approx(PAPER_R_GAIN["MR_theta_star"])
+    assert (gain_ap == pytest.approx(PAPER_R_GAIN["AP_theta_star"])
+            and gain_mr == pytest.approx(PAPER_R_GAIN["MR_theta_star"]))
 
 
 def _fake_fold(tmp: Path, key: str, fold: int, ap: float, mr: float, preds: list | None = None) -> None:
@@ -88,7 +89,8 @@ def test_render_writes_table_and_figure(tmp_path):
     runs, results = tmp_path / "runs", tmp_path / "results"
     sets = convert_folds(FIXTURE, FIXTURE / "FDDB-folds", data_dir(runs, "cpu"), 256)
     fold1 = json.loads(sets.fold_sets[1].read_text())
-    gt = [{"image_id": a["image_id"], "ellipse": a["ellipse"], "score": 0.9, "category_id": 1} for a in fold1["annotations"]]
+    gt = [{"image_id": a["image_id"], "ellipse": a["ellipse"], "score": 0.9, "category_id": 1}
+          for a in fold1["annotations"]]
     for k in FDDB_ROWS:
         _fake_fold(tmp_path, k, 1, 60, 15, gt)
     md = render_table(runs, results, "cpu")

@@ -44,7 +44,8 @@ def test_lone_fruit_silhouette_is_the_projected_ellipse(seed):
             mask = ids == 0
             # pixel-exact: a ray hits the ellipsoid iff the pixel centre lies in C* = P Q* P^T
             assert np.array_equal(mask, rasterize_ellipse(e, cam.width, cam.height))
-            inside = e[0] - e[2] > 1 and e[1] - e[2] > 1 and e[0] + e[2] < cam.width - 2 and e[1] + e[2] < cam.height - 2
+            inside = (e[0] - e[2] > 1 and e[1] - e[2] > 1 and e[0] + e[2] < cam.width - 2
+                      and e[1] + e[2] < cam.height - 2)
             if inside and mask.sum() > 150:
                 fit = _mask_ellipse(mask)
                 assert np.all(np.abs(fit[:4] - e[:4]) < 0.5), (fit, e)
@@ -194,8 +195,8 @@ def test_generate_fruit_is_deterministic_and_consistent(tmp_path):
 
 
 # reference of the default output, captured before --image-size / --domain-randomize / --val-images existed
-_REFERENCE_ARGS = ["--train-images", "5", "--test-images", "2", "--val-images", "0", "--views-per-scene", "3", "--scenes-3d", "2",
-                   "--views-3d", "2", "--views-3d-10", "3", "--seed", "11"]
+_REFERENCE_ARGS = ["--train-images", "5", "--test-images", "2", "--val-images", "0", "--views-per-scene", "3",
+                   "--scenes-3d", "2", "--views-3d", "2", "--views-3d-10", "3", "--seed", "11"]
 _REFERENCE_PIXELS = "c2f2a735384877eda16c908a61e2063de9c54892e920dee5508e6d671f506e10"
 _REFERENCE_ANNS = {"train": (39, 5885.916057, 25.832958), "test": (11, 1594.62699, 7.038944),
                    "scenes3d_3view": (37, 5904.451812, 28.6316)}
@@ -233,7 +234,8 @@ def test_image_size_keeps_the_geometry(size):
         c1, k1, p1 = fs._scene(3, split, 1, n_min, 20, 3, fs.RenderOptions(size), primary, arc)
         np.testing.assert_array_equal(c0.prims.centers, c1.prims.centers)
         assert all(np.array_equal(a, b) for a, b in zip(p0, p1))
-        np.testing.assert_allclose(k1, [[k0[0, 0] * s, 0, (size - 1) / 2], [0, k0[1, 1] * s, (size - 1) / 2], [0, 0, 1]])
+        np.testing.assert_allclose(k1, [[k0[0, 0] * s, 0, (size - 1) / 2], [0, k0[1, 1] * s, (size - 1) / 2],
+                                        [0, 0, 1]])
         for a, b in zip(p0, p1):
             e0 = project_ellipsoids(c0.ellipsoids, Camera(k0, 128, 128, a))
             e1 = project_ellipsoids(c1.ellipsoids, Camera(k1, size, size, b))
@@ -256,7 +258,8 @@ def test_image_size_in_the_files_and_only_3d(tmp_path):
     pa, pb = (json.loads((tmp_path / r / "scenes3d_2view/setting_00/poses.json").read_text()) for r in "ab")
     assert (pb["width"], pb["height"]) == (256, 256) and pb["K"][0][2] == 127.5
     assert pb["K"][0][0] == pytest.approx(2 * pa["K"][0][0])
-    assert (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes() == (tmp_path / "b/scenes3d_2view/setting_00/gt.json").read_bytes()
+    assert ((tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes()
+            == (tmp_path / "b/scenes3d_2view/setting_00/gt.json").read_bytes())
     assert json.loads((tmp_path / "b/train/scenes.json").read_text())["width"] == 256
     import cv2
 
@@ -264,5 +267,7 @@ def test_image_size_in_the_files_and_only_3d(tmp_path):
     # only the 3D sets: --only-3d, or --train-images 0 --test-images 0; same setting as with the 2D sets
     assert fs.main(["--out", str(tmp_path / "c"), *args, "--only-3d"]) == 0
     assert not (tmp_path / "c" / "train").exists() and not (tmp_path / "c" / "test").exists()
-    assert (tmp_path / "c/scenes3d_2view/setting_00/gt.json").read_bytes() == (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes()
-    assert (tmp_path / "c/scenes3d_2view/setting_00/view_001.png").read_bytes() == (tmp_path / "a/scenes3d_2view/setting_00/view_001.png").read_bytes()
+    assert ((tmp_path / "c/scenes3d_2view/setting_00/gt.json").read_bytes()
+            == (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes())
+    assert ((tmp_path / "c/scenes3d_2view/setting_00/view_001.png").read_bytes()
+            == (tmp_path / "a/scenes3d_2view/setting_00/view_001.png").read_bytes())

@@ -20,7 +20,8 @@ def example(tmp_path_factory) -> Path:
 
 
 @FUZZ
-@given(seed=st.integers(0, 2**32 - 1), target=st.sampled_from(["poses.json", "detections.json", "gt.json", "view_001.png"]))
+@given(seed=st.integers(0, 2**32 - 1),
+       target=st.sampled_from(["poses.json", "detections.json", "gt.json", "view_001.png"]))
 def test_localize_keeps_the_promise(example, tmp_path_factory, seed, target):
     outcome = input_fuzz.localize_case(example, tmp_path_factory.mktemp("w"), target, random.Random(seed))
     assert outcome.ok, outcome
@@ -39,7 +40,8 @@ def test_eval_metrics_keeps_the_promise(tmp_path_factory, seed, target):
 def test_detector_detect_keeps_the_promise(example, tmp_path_factory, seed, target):
     from detector.inference import DEFAULT_WEIGHTS
 
-    outcome = input_fuzz.detect_case(example, DEFAULT_WEIGHTS, tmp_path_factory.mktemp("w"), target, random.Random(seed))
+    outcome = input_fuzz.detect_case(example, DEFAULT_WEIGHTS, tmp_path_factory.mktemp("w"), target,
+                                     random.Random(seed))
     assert outcome.ok, outcome
 
 

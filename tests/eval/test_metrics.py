@@ -149,7 +149,8 @@ def test_ground_truth_errors(case):
         "set.json: annotations[1].image_id: unknown image id -5")
     assert err(lambda g: g["images"].append(dict(g["images"][0]))).startswith(
         f"set.json: images[{len(gt['images'])}].id: duplicate image id")
-    assert err(lambda g: g["images"][0].__setitem__("width", 0)).startswith("set.json: images[0].width: must be positive")
+    assert err(lambda g: g["images"][0].__setitem__("width", 0)).startswith(
+        "set.json: images[0].width: must be positive")
     assert err(lambda g: g.pop("annotations")).startswith("set.json: annotations: missing")
     assert err(lambda g: g["annotations"][0].__setitem__("iscrowd", 3)).startswith(
         "set.json: annotations[0].iscrowd: must be 0 or 1")

@@ -16,7 +16,8 @@ from quadric_slam.detection_metrics import Criteria, box_iou_matrix, match_sorte
 def _image(boxes, scores, pred_boxes=None, gt_ellipses=None, pred_ellipses=None, w=100, h=80):
     gt = np.asarray(boxes, float).reshape(-1, 4)
     pb = gt if pred_boxes is None else np.asarray(pred_boxes, float).reshape(-1, 4)
-    return rp.SplitImage(1, w, h, gt, np.full((len(gt), 5), np.nan) if gt_ellipses is None else np.asarray(gt_ellipses, float),
+    return rp.SplitImage(1, w, h, gt,
+                         np.full((len(gt), 5), np.nan) if gt_ellipses is None else np.asarray(gt_ellipses, float),
                          np.zeros((len(pb), 5)) if pred_ellipses is None else np.asarray(pred_ellipses, float),
                          pb, np.asarray(scores, float))
 
@@ -120,7 +121,8 @@ CIRCLES = {1: [[20.0, 20.0, 8.0, 8.0, 0.0], [45.0, 25.0, 6.0, 6.0, 0.0], [58.0, 
 
 
 def _clipped_box(c):
-    x0, y0, x1, y1 = max(c[0] - c[2], -0.5), max(c[1] - c[2], -0.5), min(c[0] + c[2], W - 0.5), min(c[1] + c[2], H - 0.5)
+    x0, y0 = max(c[0] - c[2], -0.5), max(c[1] - c[2], -0.5)
+    x1, y1 = min(c[0] + c[2], W - 0.5), min(c[1] + c[2], H - 0.5)
     return [x0, y0, x1 - x0, y1 - y0]
 
 
@@ -137,7 +139,8 @@ def _write_split(folder, boxes_only=False):
                 a["ellipse"] = c
             anns.append(a)
     if boxes_only:  # a sliver at the crop edge
-        anns.append({"id": len(anns) + 1, "image_id": 2, "category_id": 1, "bbox": [-0.5, 10.0, 2.5, 20.0], "iscrowd": 0})
+        anns.append({"id": len(anns) + 1, "image_id": 2, "category_id": 1, "bbox": [-0.5, 10.0, 2.5, 20.0],
+                     "iscrowd": 0})
     path = folder / "annotations.json"
     path.write_text(json.dumps({"images": images, "annotations": anns, "categories": [{"id": 1, "name": "fruit"}]}))
     return path

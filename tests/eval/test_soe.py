@@ -74,7 +74,8 @@ def test_generate_soe_is_deterministic(tmp_path):
     a, b = _tree_bytes(tmp_path / "a"), _tree_bytes(tmp_path / "b")
     assert a == b
     assert sorted(a) == sorted(["train/annotations.json", "test/annotations.json", "val/annotations.json"]
-                               + [f"train/images/{i:06d}.png" for i in range(6)] + [f"test/images/{i:06d}.png" for i in range(3)]
+                               + [f"train/images/{i:06d}.png" for i in range(6)]
+                               + [f"test/images/{i:06d}.png" for i in range(3)]
                                + [f"val/images/{i:06d}.png" for i in range(2)])
     # the validation split is its own draw, not a copy of the test split
     assert a["val/images/000000.png"] != a["test/images/000000.png"]
@@ -91,7 +92,8 @@ def test_contact_sheet_draws_the_ground_truth(tmp_path):
 
     assert soe.main(["--out", str(tmp_path), "--train", "0", "--test", "5", "--val", "0", "--seed", "1"]) == 0
     out = tmp_path / "sheet.png"
-    assert contact_sheet.main(["--set", str(tmp_path / "test/annotations.json"), "--out", str(out), "--n", "4", "--cols", "2"]) == 0
+    assert contact_sheet.main(["--set", str(tmp_path / "test/annotations.json"), "--out", str(out), "--n", "4",
+                               "--cols", "2"]) == 0
     sheet = contact_sheet.contact_sheet(tmp_path / "test/annotations.json", n=4, cols=2, scale=3)
     assert sheet.shape == (2 * (384 + 4) + 4, 2 * (384 + 4) + 4, 3)
     yellow = np.all(np.abs(sheet.astype(int) - contact_sheet.ELLIPSE_COLOR) < 40, axis=-1)

@@ -48,7 +48,8 @@ def _greedy_accept(hyp: _Hypotheses, used: list[np.ndarray], min_views: int) -> 
     keep = np.flatnonzero(support >= min_views)
     if len(keep) == 0:
         return []
-    best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
+    best = np.where(slot[keep] >= 0,
+                    np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
     mean_cost = np.where(np.isfinite(ccost[keep]), ccost[keep], 0.0).sum(axis=1) / support[keep]
     # identical initial assignments are the same object seen from several seed pairs: keep the cheapest
     order = np.lexsort((mean_cost, -support[keep]))

@@ -21,7 +21,8 @@ from tests.fusion import association_reference as reference
 
 
 def _random_hypotheses(rng: np.random.Generator, h: int, v: int, k: int, n_det: int) -> _Hypotheses:
-    """Candidates as ``_verify`` leaves them: distinct detections per (hypothesis, view), sorted by cost, -1 / inf after."""
+    """Candidates as ``_verify`` leaves them: distinct detections per (hypothesis, view), sorted by cost,
+    -1 / inf after."""
     det = np.full((h, v, k), -1, np.int64)
     cost = np.full((h, v, k), np.inf)
     for i in range(h):
@@ -78,7 +79,8 @@ def test_sphere_images_are_the_projected_ellipses_centers_and_mean_radii():
     scene = make_scene(3, n_objects=5, n_views=2)
     cam = next(iter(scene.cameras.values()))
     rng = np.random.default_rng(0)
-    centers = cam.center + (cam.camera_to_world[:3, :3] @ np.stack([rng.uniform(-0.2, 0.2, 50), rng.uniform(-0.2, 0.2, 50),
+    centers = cam.center + (cam.camera_to_world[:3, :3] @ np.stack([rng.uniform(-0.2, 0.2, 50),
+                                                                    rng.uniform(-0.2, 0.2, 50),
                                                                     rng.uniform(-0.1, 1.0, 50)])).T
     radii = rng.uniform(0.01, 0.08, 50)
     pred, valid = sphere_images(cam.P, centers, radii)

@@ -52,8 +52,8 @@ def _png_header_claiming(w: int, h: int) -> bytes:
 
 
 def _localize(d: Path, out: Path, *extra: str) -> int:
-    return localize_main(["--views", str(d), "--poses", str(d / "poses.json"), "--detections", str(d / "detections.json"),
-                          "--out", str(out), "--quiet", *extra])
+    return localize_main(["--views", str(d), "--poses", str(d / "poses.json"),
+                          "--detections", str(d / "detections.json"), "--out", str(out), "--quiet", *extra])
 
 
 @pytest.mark.parametrize("case, words", [
@@ -135,7 +135,8 @@ def test_weights_config_with_a_bad_type_exit_2(scene_dir, tmp_path, capsys):
     _assert_one_line(capsys, "w.json", "image_size", "integer")
 
 
-@pytest.mark.parametrize("case, words", [("a_folder", ["--out", "folder"]), ("under_a_file", ["--out", "not a folder"])])
+@pytest.mark.parametrize("case, words", [("a_folder", ["--out", "folder"]),
+                                         ("under_a_file", ["--out", "not a folder"])])
 def test_detect_out_checked_before_the_model_loads(scene_dir, tmp_path, capsys, case, words):
     if case == "a_folder":
         out = tmp_path / "dets"
@@ -181,6 +182,7 @@ def test_metrics_duplicates_beyond_max_dets_give_what_the_kept_ones_give(metric_
     kept = [p for p in preds if p["image_id"] != iid] + [dict(preds[0], score=0.5)] * 100
     for name, rows in (("dup.json", dup), ("kept.json", kept)):
         (d / name).write_text(json.dumps(rows))
-        assert metrics_main(["--gt", str(d / "set.json"), "--pred", str(d / name), "--out", str(d / (name + ".out"))]) == 0
+        assert metrics_main(["--gt", str(d / "set.json"), "--pred", str(d / name),
+                             "--out", str(d / (name + ".out"))]) == 0
     capsys.readouterr()
     assert json.loads((d / "dup.json.out").read_text()) == json.loads((d / "kept.json.out").read_text())

@@ -86,9 +86,11 @@ def big_scene(tmp_path_factory) -> Path:
 
 def _run(scene: Path, out: Path, dets: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "fusion.localize", "--views", str(scene), "--poses",
-                             str(scene / "poses.json"), "--detections", str(scene / dets), "--out", str(out), "--quiet"],
+                             str(scene / "poses.json"), "--detections", str(scene / dets), "--out", str(out),
+                             "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # xdist workers ignore SIGINT
+                            # xdist workers ignore SIGINT
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _check_one_set(out: Path, allowed: set[str]) -> str:

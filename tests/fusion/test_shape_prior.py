@@ -43,7 +43,8 @@ def test_auto_mode_keeps_exact_ellipses_exact_and_always_mode_biases_a_little():
     errs = {}
     for name, res in (("auto", auto), ("always", always)):
         assert len(res.objects) == 6
-        errs[name] = max(np.abs(np.sort(o.ellipsoid.radii) / np.sort(scene.ellipsoids[o.id].radii) - 1).max() for o in res.objects)
+        errs[name] = max(np.abs(np.sort(o.ellipsoid.radii) / np.sort(scene.ellipsoids[o.id].radii) - 1).max()
+                         for o in res.objects)
     assert errs["auto"] < 1e-6
     assert 1e-6 < errs["always"] < 0.05  # small objects (about 10 px): the bias is visible
     with pytest.raises(ValueError):

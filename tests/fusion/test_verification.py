@@ -24,7 +24,8 @@ def _lists(scene):
 def _true_tracks(scene, names) -> list[dict[int, int]]:
     tracks = []
     for k in range(len(scene.ellipsoids)):
-        tr = {v: int(np.flatnonzero(scene.truth[n] == k)[0]) for v, n in enumerate(names) if (scene.truth[n] == k).any()}
+        tr = {v: int(np.flatnonzero(scene.truth[n] == k)[0]) for v, n in enumerate(names)
+              if (scene.truth[n] == k).any()}
         if len(tr) >= 2:
             tracks.append(tr)
     return tracks
@@ -135,7 +136,8 @@ def test_narrow_baseline_exact_three_views_is_exact(seed):
     """Touching fruit, views in a 30-45 degree cone: every track is one object and every object is found."""
     rng = np.random.default_rng(seed)
     cone = float(rng.uniform(30.0, 45.0))
-    scene = make_scene(seed, n_objects=int(rng.integers(8, 21)), n_views=3, width=128, height=128, cone_deg=cone, fruit=True)
+    scene = make_scene(seed, n_objects=int(rng.integers(8, 21)), n_views=3, width=128, height=128, cone_deg=cone,
+                       fruit=True)
     names, cams, ells = _lists(scene)
     res = associate(cams, ells)
     assert _pure(scene, names, res.tracks)

@@ -24,7 +24,8 @@ from quadric_slam import rerun_log
 from eval.fusion_scenes import make_scene, write_scene
 
 ROOT = Path(__file__).resolve().parents[2]
-URL_RE = re.compile(r"web viewer at (http://127\.0\.0\.1:(\d+)/\?url=rerun%2Bhttp%3A%2F%2F127\.0\.0\.1%3A(\d+)%2Fproxy)")
+URL_RE = re.compile(r"web viewer at "
+                    r"(http://127\.0\.0\.1:(\d+)/\?url=rerun%2Bhttp%3A%2F%2F127\.0\.0\.1%3A(\d+)%2Fproxy)")
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +127,8 @@ def test_missing_viewer_executable_fails_first(scene_dir, tmp_path, monkeypatch,
     monkeypatch.setattr(fusion.localize, "load_poses", _no_work)
     assert main(_args(scene_dir, tmp_path / "out", flag)) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"localize: error: {flag}: the Rerun viewer executable was not found"), err
+    assert len(err) == 1 and err[0].startswith(
+        f"localize: error: {flag}: the Rerun viewer executable was not found"), err
     assert not (tmp_path / "out").exists()
 
 
@@ -222,7 +224,8 @@ def _start_serving(scene_dir: Path, out: Path) -> tuple[subprocess.Popen, list[s
     """``localize --serve`` in a subprocess; its stderr lines are collected in the background."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "fusion.localize", *_args(scene_dir, out, "--serve")], cwd=ROOT,
-                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True,
                             preexec_fn=_ctrl_c_as_in_a_terminal)
     lines: list[str] = []
     seen = threading.Event()

@@ -41,8 +41,8 @@ def noisy(ellipses: np.ndarray, rng: np.random.Generator, sigma_px: float) -> np
 def perturbed(e: Ellipsoid, rng: np.random.Generator, center_m: float = 0.005, rot_rad: float = 0.1,
               log_radius: float = 0.1) -> Ellipsoid:
     dr = Rotation.from_rotvec(rng.normal(scale=rot_rad, size=3)).as_matrix()
-    return Ellipsoid(e.center + rng.normal(scale=center_m, size=3), e.radii * np.exp(rng.normal(scale=log_radius, size=3)),
-                     e.rotation @ dr)
+    return Ellipsoid(e.center + rng.normal(scale=center_m, size=3),
+                     e.radii * np.exp(rng.normal(scale=log_radius, size=3)), e.rotation @ dr)
 
 
 def grid_objects(rng: np.random.Generator, n: int, spacing: float = 0.12) -> list[Ellipsoid]:
@@ -50,5 +50,6 @@ def grid_objects(rng: np.random.Generator, n: int, spacing: float = 0.12) -> lis
     side = int(np.ceil(n ** (1 / 3)))
     idx = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
     centers = (idx - (side - 1) / 2) * spacing + rng.uniform(-0.01, 0.01, size=(n, 3))
-    return [Ellipsoid(c, rng.uniform(0.02, 0.04, 3), Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix())
+    return [Ellipsoid(c, rng.uniform(0.02, 0.04, 3),
+                      Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix())
             for c in centers]

@@ -126,7 +126,8 @@ def _write_model(folder: Path, cameras_txt: str, images_txt: str) -> Path:
 
 
 def test_camera_models_and_pixel_convention(tmp_path):
-    m = _write_model(tmp_path / "m", "1 SIMPLE_RADIAL 640 480 500 320.5 240.5 -0.05\n2 SIMPLE_PINHOLE 640 480 400 320 240\n",
+    m = _write_model(tmp_path / "m",
+                     "1 SIMPLE_RADIAL 640 480 500 320.5 240.5 -0.05\n2 SIMPLE_PINHOLE 640 480 400 320 240\n",
                      "1 1 0 0 0 0 0 0 1 a.png\n\n2 1 0 0 0 0 0 1 2 b.png\n\n")
     poses = load_colmap_poses(m)
     a, b = poses.cameras["a.png"], poses.cameras["b.png"]
@@ -140,7 +141,8 @@ def test_camera_models_and_pixel_convention(tmp_path):
 
 
 @pytest.mark.parametrize("cameras_txt, images_txt, expect", [
-    ("1 OPENCV_FISHEYE 640 480 500 500 320 240 0 0 0 0\n", "1 1 0 0 0 0 0 0 1 a.png\n\n", "OPENCV_FISHEYE is not supported"),
+    ("1 OPENCV_FISHEYE 640 480 500 500 320 240 0 0 0 0\n", "1 1 0 0 0 0 0 0 1 a.png\n\n",
+     "OPENCV_FISHEYE is not supported"),
     ("1 PINHOLE 640 480 -5 500 320 240\n", "1 1 0 0 0 0 0 0 1 a.png\n\n", "focal lengths must be positive"),
     ("1 PINHOLE 640 480 500 500 320 240\n", "1 1 0 0 0 0 0 0 1 missing.png\n\n", "no file 'missing.png'"),
     ("1 PINHOLE 640 480 500 500 320 240\n", "1 1 0 0 0 0 0 0 1 ../a.png\n\n", "leave"),

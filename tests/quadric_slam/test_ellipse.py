@@ -89,7 +89,8 @@ def test_normalize_swaps_axes_and_wraps_theta(e, turns):
     assert -np.pi / 2 < n[4] <= np.pi / 2
     assert_same_ellipse(n, e, rtol=1e-12)
     # the same curve: identical conics
-    np.testing.assert_allclose(ellipse_to_conic(n), ellipse_to_conic(swapped), atol=1e-9 * max(1.0, np.abs(ellipse_to_conic(e)).max()))
+    np.testing.assert_allclose(ellipse_to_conic(n), ellipse_to_conic(swapped),
+                               atol=1e-9 * max(1.0, np.abs(ellipse_to_conic(e)).max()))
 
 
 def test_normalize_and_ellipse_class():
@@ -169,7 +170,8 @@ def test_bbox_eq4_matches_boundary_extremes(e):
     assert np.all(pts[:, 1] >= box[1] - 1e-9 * scale) and np.all(pts[:, 1] <= box[3] + 1e-9 * scale)
     # dense sampling reaches the box to within the chord sagitta a (pi/n)^2 / 2
     tol = e[2] * (np.pi / 4096) ** 2
-    np.testing.assert_allclose([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()], box, atol=tol + 1e-9 * scale)
+    np.testing.assert_allclose([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()], box,
+                               atol=tol + 1e-9 * scale)
     # E_l is the diagonal of the box of the axis-aligned ellipse (any theta)
     aligned = ellipse_bbox(np.array([0, 0, e[2], e[3], 0.0]))
     assert ellipse_extended_square_side(e) == pytest.approx(box_extended_square_side(aligned))

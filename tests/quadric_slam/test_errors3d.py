@@ -62,7 +62,8 @@ def test_ten_degrees_about_each_axis(axis):
     assert np.rad2deg(rotation_error(est, gt)) == pytest.approx(10.0, abs=1e-9)
     # 180 deg about an axis is a symmetry
     vec[axis] = np.pi
-    assert rotation_error(Ellipsoid(np.zeros(3), [3.0, 2.0, 1.0], Rotation.from_rotvec(vec).as_matrix()), gt) == pytest.approx(0.0, abs=TOL)
+    assert rotation_error(Ellipsoid(np.zeros(3), [3.0, 2.0, 1.0], Rotation.from_rotvec(vec).as_matrix()),
+                          gt) == pytest.approx(0.0, abs=TOL)
 
 
 @SETTINGS

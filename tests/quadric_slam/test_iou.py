@@ -77,8 +77,10 @@ def test_ellipses_outside_the_image():
 
 def test_iou_matrix_matches_paired():
     rng = np.random.default_rng(3)
-    a = np.column_stack([rng.uniform(0, 100, (5, 2)), rng.uniform(10, 40, 5), rng.uniform(2, 10, 5), rng.uniform(-1.5, 1.5, 5)])
-    b = np.column_stack([rng.uniform(0, 100, (4, 2)), rng.uniform(10, 40, 4), rng.uniform(2, 10, 4), rng.uniform(-1.5, 1.5, 4)])
+    a = np.column_stack([rng.uniform(0, 100, (5, 2)), rng.uniform(10, 40, 5), rng.uniform(2, 10, 5),
+                         rng.uniform(-1.5, 1.5, 5)])
+    b = np.column_stack([rng.uniform(0, 100, (4, 2)), rng.uniform(10, 40, 4), rng.uniform(2, 10, 4),
+                         rng.uniform(-1.5, 1.5, 4)])
     m = ellipse_iou_matrix(a, b)
     assert m.shape == (5, 4)
     paired = ellipse_iou(a[:, None, :], b[None, :, :])

@@ -1,4 +1,5 @@
-"""The vectorised ellipse factor: agreement with the scalar projection, with per-detection factors, and the batch cache."""
+"""The vectorised ellipse factor: agreement with the scalar projection, with per-detection factors, and the batch
+cache."""
 from __future__ import annotations
 
 import gtsam
@@ -120,7 +121,8 @@ def test_object_factor_is_the_sum_of_detection_factors(robust, variable_cameras)
     stacked.add(make_object_factor(1, 2, ObjectObservations.of(cams, meas, sig), robust, 1.0, camera_pose_keys=keys))
     for graph in (per_detection, stacked):
         for j, c in enumerate(cams):  # anchors the camera variables (and every key appears in both graphs)
-            graph.add(gtsam.PriorFactorPose3(10 + j, gtsam.Pose3(c.camera_to_world), gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+            graph.add(gtsam.PriorFactorPose3(10 + j, gtsam.Pose3(c.camera_to_world),
+                                             gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
     assert stacked.error(values) == pytest.approx(per_detection.error(values), rel=1e-12)
     h1, g1 = per_detection.linearize(values).hessian()
     h2, g2 = stacked.linearize(values).hessian()

@@ -95,8 +95,8 @@ def test_projection_known_sphere():
 
 
 @SETTINGS
-@given(rotations(), st.lists(st.floats(0.05, 3.0), min_size=3, max_size=3), st.lists(st.floats(-5, 5), min_size=3, max_size=3),
-       st.floats(-10, 10).filter(lambda s: abs(s) > 1e-3))
+@given(rotations(), st.lists(st.floats(0.05, 3.0), min_size=3, max_size=3),
+       st.lists(st.floats(-5, 5), min_size=3, max_size=3), st.floats(-10, 10).filter(lambda s: abs(s) > 1e-3))
 def test_dual_quadric_round_trip(rot, radii, center, scale):
     q = dual_quadric_from_parts(np.array(center), np.array(radii), rot)
     c, r, r_rot = parts_from_dual_quadric(scale * q)

@@ -20,7 +20,8 @@ def _camera(rng: np.random.Generator) -> Camera:
 
 
 def _ellipsoids(rng: np.random.Generator, n: int) -> list[Ellipsoid]:
-    return [Ellipsoid(rng.normal(size=3), rng.uniform(0.05, 0.8, 3), Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix())
+    return [Ellipsoid(rng.normal(size=3), rng.uniform(0.05, 0.8, 3),
+                      Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix())
             for _ in range(n)]
 
 

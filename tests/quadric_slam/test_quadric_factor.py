@@ -65,7 +65,8 @@ def test_residual_is_continuous_across_half_pi_and_for_circles():
     circles = np.stack([measurement_vector([10.0, 20.0, 15.0, 15.0, t]) for t in np.linspace(-1.5, 1.5, 7)])
     np.testing.assert_allclose(circles, np.broadcast_to(circles[0], circles.shape), atol=1e-12)
     # nearly-circular: a 90 degree turn of theta moves the residual by O(a - b), not O(a)
-    d = measurement_vector([10.0, 20.0, 15.0 + 1e-6, 15.0, 0.0]) - measurement_vector([10.0, 20.0, 15.0 + 1e-6, 15.0, 1.5])
+    d = (measurement_vector([10.0, 20.0, 15.0 + 1e-6, 15.0, 0.0])
+         - measurement_vector([10.0, 20.0, 15.0 + 1e-6, 15.0, 1.5]))
     assert np.abs(d).max() < 1e-5
 
 
@@ -86,7 +87,8 @@ def test_factor_error_scales_with_sigma_and_kernels():
     cam = cameras_around(rng, e.center, 1)[0]
     meas = e.project(cam) + np.array([3.0, -2.0, 1.0, 0.5, 0.0])
     v = _values(e)
-    errs = {s: make_quadric_factor(1, 2, cam, meas, make_noise_model(np.full(5, s), "none")).error(v) for s in (1.0, 2.0)}
+    errs = {s: make_quadric_factor(1, 2, cam, meas, make_noise_model(np.full(5, s), "none")).error(v)
+            for s in (1.0, 2.0)}
     assert errs[1.0] == pytest.approx(4.0 * errs[2.0], rel=1e-12)
     huber = make_quadric_factor(1, 2, cam, meas, make_noise_model(np.ones(5), "huber", 1.345)).error(v)
     cauchy = make_quadric_factor(1, 2, cam, meas, make_noise_model(np.ones(5), "cauchy", 1.0)).error(v)

@@ -189,15 +189,21 @@ POSE_CASES = [
     # (mutation of native_poses(), entry, field, words in the message)
     (lambda d: d["views"][2].pop("camera_to_world"), "views[2]", "camera_to_world", "missing"),
     (lambda d: d["views"][1].pop("image"), "views[1]", "image", "missing"),
-    (lambda d: d["views"][2].__setitem__("camera_to_world", [[1, 0, 0], [0, 1, 0], [0, 0, 1]]), "views[2]", "camera_to_world", "shape"),
-    (lambda d: d["views"][0]["camera_to_world"][0].__setitem__(3, float("nan")), "views[0]", "camera_to_world", "finite"),
+    (lambda d: d["views"][2].__setitem__("camera_to_world", [[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
+     "views[2]", "camera_to_world", "shape"),
+    (lambda d: d["views"][0]["camera_to_world"][0].__setitem__(3, float("nan")),
+     "views[0]", "camera_to_world", "finite"),
     (lambda d: d["views"][0]["camera_to_world"][1].__setitem__(1, "x"), "views[0]", "camera_to_world", "numbers"),
-    (lambda d: d["views"][2]["camera_to_world"][0].__setitem__(0, 1.5), "views[2]", "camera_to_world", "not a rotation"),
-    (lambda d: d["views"][1].__setitem__("camera_to_world", np.diag([1.0, 1.0, -1.0, 1.0]).tolist()), "views[1]", "camera_to_world", "reflection"),
-    (lambda d: d["views"][1]["camera_to_world"].__setitem__(3, [0, 0, 0.5, 1]), "views[1]", "camera_to_world", "last row"),
+    (lambda d: d["views"][2]["camera_to_world"][0].__setitem__(0, 1.5),
+     "views[2]", "camera_to_world", "not a rotation"),
+    (lambda d: d["views"][1].__setitem__("camera_to_world", np.diag([1.0, 1.0, -1.0, 1.0]).tolist()),
+     "views[1]", "camera_to_world", "reflection"),
+    (lambda d: d["views"][1]["camera_to_world"].__setitem__(3, [0, 0, 0.5, 1]),
+     "views[1]", "camera_to_world", "last row"),
     (lambda d: d["views"][1].__setitem__("image", "/abs/view.png"), "views[1]", "image", "absolute"),
     (lambda d: d["views"][1].__setitem__("image", "../view.png"), "views[1]", "image", "leaves the views folder"),
-    (lambda d: d["views"][1].__setitem__("image", "sub/../../view.png"), "views[1]", "image", "leaves the views folder"),
+    (lambda d: d["views"][1].__setitem__("image", "sub/../../view.png"),
+     "views[1]", "image", "leaves the views folder"),
     (lambda d: d["views"][2].__setitem__("image", "./view_000.png"), "views[2]", "image", "listed twice"),
     (lambda d: d["views"][1].__setitem__("width", 0), "views[1]", "width", "positive"),
     (lambda d: d["views"][1].__setitem__("height", -4), "views[1]", "height", "positive"),
@@ -228,7 +234,8 @@ def test_poses_missing_image_file(tmp_path):
 
 NS_CASES = [
     (lambda d: d["frames"][1].pop("transform_matrix"), "frames[1]", "transform_matrix", "missing"),
-    (lambda d: d["frames"][1]["transform_matrix"][0].__setitem__(1, 0.3), "frames[1]", "transform_matrix", "not a rotation"),
+    (lambda d: d["frames"][1]["transform_matrix"][0].__setitem__(1, 0.3),
+     "frames[1]", "transform_matrix", "not a rotation"),
     (lambda d: d["frames"][0].pop("file_path"), "frames[0]", "file_path", "missing"),
     (lambda d: d["frames"][0].__setitem__("file_path", "../x.png"), "frames[0]", "file_path", "leaves"),
     (lambda d: d["frames"][1].__setitem__("file_path", "./view_000.png"), "frames[1]", "file_path", "twice"),
@@ -269,7 +276,8 @@ def test_nerfstudio_distortion_is_kept_for_undistortion(tmp_path):
 def test_nerfstudio_missing_image_file(tmp_path):
     save_nerfstudio_transforms(tmp_path / "transforms.json", make_cameras())
     touch_images(tmp_path, ["view_000.png", "view_001.png"])
-    raises_input_error(tmp_path / "transforms.json", entry="frames[2]", field="file_path", contains="no image", views_dir=tmp_path)
+    raises_input_error(tmp_path / "transforms.json", entry="frames[2]", field="file_path", contains="no image",
+                       views_dir=tmp_path)
 
 
 def test_normalize_image_name():
@@ -331,7 +339,8 @@ def base_detections():
         {"image": "view_000.png", "detections": [{"ellipse": [1, 2, 3, 2, 0.1], "score": 0.5}]},
         {"image": "view_001.png", "detections": [
             {"ellipse": [1, 2, 3, 2, 0.1]},
-            {"ellipse": [4, 5, 6, 2, 0.1], "score": 0.7, "visible_box": [0, 0, 4, 4], "sigma": [1, 1, 1, 1, 0.1], "object_id": 2}]},
+            {"ellipse": [4, 5, 6, 2, 0.1], "score": 0.7, "visible_box": [0, 0, 4, 4], "sigma": [1, 1, 1, 1, 0.1],
+             "object_id": 2}]},
     ]}
 
 
@@ -339,16 +348,24 @@ DET_CASES = [
     (lambda d: d.pop("views"), None, "views", "missing"),
     (lambda d: d["views"][1].pop("detections"), "views[1]", "detections", "missing"),
     (lambda d: d["views"][1]["detections"][1].pop("ellipse"), "views[1].detections[1]", "ellipse", "missing"),
-    (lambda d: d["views"][1]["detections"][1].__setitem__("ellipse", [1, 2, 3]), "views[1].detections[1]", "ellipse", "shape"),
-    (lambda d: d["views"][1]["detections"][1]["ellipse"].__setitem__(3, 0.0), "views[1].detections[1]", "ellipse", "positive"),
-    (lambda d: d["views"][1]["detections"][0]["ellipse"].__setitem__(2, -3.0), "views[1].detections[0]", "ellipse", "positive"),
-    (lambda d: d["views"][1]["detections"][0]["ellipse"].__setitem__(0, float("inf")), "views[1].detections[0]", "ellipse", "finite"),
+    (lambda d: d["views"][1]["detections"][1].__setitem__("ellipse", [1, 2, 3]),
+     "views[1].detections[1]", "ellipse", "shape"),
+    (lambda d: d["views"][1]["detections"][1]["ellipse"].__setitem__(3, 0.0),
+     "views[1].detections[1]", "ellipse", "positive"),
+    (lambda d: d["views"][1]["detections"][0]["ellipse"].__setitem__(2, -3.0),
+     "views[1].detections[0]", "ellipse", "positive"),
+    (lambda d: d["views"][1]["detections"][0]["ellipse"].__setitem__(0, float("inf")),
+     "views[1].detections[0]", "ellipse", "finite"),
     (lambda d: d["views"][0]["detections"][0].__setitem__("score", 1.5), "views[0].detections[0]", "score", "[0, 1]"),
     (lambda d: d["views"][0]["detections"][0].__setitem__("score", -0.1), "views[0].detections[0]", "score", "[0, 1]"),
-    (lambda d: d["views"][1]["detections"][1].__setitem__("sigma", [1, 1, 0, 1, 0.1]), "views[1].detections[1]", "sigma", "positive"),
-    (lambda d: d["views"][1]["detections"][1].__setitem__("sigma", [1, 1, 1]), "views[1].detections[1]", "sigma", "shape"),
-    (lambda d: d["views"][1]["detections"][1].__setitem__("visible_box", [5, 0, 4, 4]), "views[1].detections[1]", "visible_box", "x0 <= x1"),
-    (lambda d: d["views"][1]["detections"][1].__setitem__("object_id", 1.5), "views[1].detections[1]", "object_id", "integer"),
+    (lambda d: d["views"][1]["detections"][1].__setitem__("sigma", [1, 1, 0, 1, 0.1]),
+     "views[1].detections[1]", "sigma", "positive"),
+    (lambda d: d["views"][1]["detections"][1].__setitem__("sigma", [1, 1, 1]),
+     "views[1].detections[1]", "sigma", "shape"),
+    (lambda d: d["views"][1]["detections"][1].__setitem__("visible_box", [5, 0, 4, 4]),
+     "views[1].detections[1]", "visible_box", "x0 <= x1"),
+    (lambda d: d["views"][1]["detections"][1].__setitem__("object_id", 1.5),
+     "views[1].detections[1]", "object_id", "integer"),
     (lambda d: d["views"][1].__setitem__("image", "../x.png"), "views[1]", "image", "leaves"),
     (lambda d: d["views"][1].__setitem__("image", "view_000.png"), "views[1]", "image", "twice"),
 ]
@@ -358,7 +375,8 @@ DET_CASES = [
 def test_detections_validation_names_file_entry_field(tmp_path, mutate, entry, field, words):
     data = base_detections()
     mutate(data)
-    raises_input_error(write(tmp_path / "detections.json", data), entry=entry, field=field, contains=words, loader=load_detections)
+    raises_input_error(write(tmp_path / "detections.json", data), entry=entry, field=field, contains=words,
+                       loader=load_detections)
 
 
 def test_detection_naming_unknown_image(tmp_path):
@@ -434,18 +452,23 @@ ELL_CASES = [
     (lambda d: d["ellipsoids"][0].__setitem__("center", [0, 0]), "ellipsoids[0]", "center", "shape"),
     (lambda d: d["ellipsoids"][0]["center"].__setitem__(0, float("nan")), "ellipsoids[0]", "center", "finite"),
     (lambda d: d["ellipsoids"][1]["rotation"][0].__setitem__(0, 2.0), "ellipsoids[1]", "rotation", "not a rotation"),
-    (lambda d: d["ellipsoids"][1].__setitem__("rotation", (-np.eye(3)).tolist()), "ellipsoids[1]", "rotation", "reflection"),
+    (lambda d: d["ellipsoids"][1].__setitem__("rotation", (-np.eye(3)).tolist()),
+     "ellipsoids[1]", "rotation", "reflection"),
     (lambda d: d["ellipsoids"][1].__setitem__("id", 0), "ellipsoids[1]", "id", "twice"),
     (lambda d: d["ellipsoids"][1].__setitem__("id", "one"), "ellipsoids[1]", "id", "integer"),
     (lambda d: d["ellipsoids"][1].__setitem__("views", "a.png"), "ellipsoids[1]", "views", "array"),
     (lambda d: d["ellipsoids"][1].__setitem__("views", ["../a.png"]), "ellipsoids[1]", "views[0]", "leaves"),
     (lambda d: d["ellipsoids"][1].__setitem__("detections", [["a.png"]]), "ellipsoids[1]", "detections[0]", "pair"),
-    (lambda d: d["ellipsoids"][1].__setitem__("detections", [["a.png", -1]]), "ellipsoids[1]", "detections[0]", "non-negative"),
-    (lambda d: d["ellipsoids"][1].__setitem__("reprojection_rms_px", -1.0), "ellipsoids[1]", "reprojection_rms_px", ">= 0"),
-    (lambda d: d["ellipsoids"][1].__setitem__("covariance", np.eye(6).tolist()), "ellipsoids[1]", "covariance", "shape"),
+    (lambda d: d["ellipsoids"][1].__setitem__("detections", [["a.png", -1]]),
+     "ellipsoids[1]", "detections[0]", "non-negative"),
+    (lambda d: d["ellipsoids"][1].__setitem__("reprojection_rms_px", -1.0),
+     "ellipsoids[1]", "reprojection_rms_px", ">= 0"),
+    (lambda d: d["ellipsoids"][1].__setitem__("covariance", np.eye(6).tolist()),
+     "ellipsoids[1]", "covariance", "shape"),
     (_asym, "ellipsoids[1]", "covariance", "symmetric"),
     (lambda d: d["ellipsoids"][1].__setitem__("kind", 3), "ellipsoids[1]", "kind", "string"),
-    (lambda d: d["ellipsoids"][1].__setitem__("covariance", (-np.eye(9)).tolist()), "ellipsoids[1]", "covariance", "semi-definite"),
+    (lambda d: d["ellipsoids"][1].__setitem__("covariance", (-np.eye(9)).tolist()),
+     "ellipsoids[1]", "covariance", "semi-definite"),
 ]
 
 
@@ -453,7 +476,8 @@ ELL_CASES = [
 def test_ellipsoids_validation_names_file_entry_field(tmp_path, mutate, entry, field, words):
     data = base_ellipsoids()
     mutate(data)
-    raises_input_error(write(tmp_path / "ellipsoids.json", data), entry=entry, field=field, contains=words, loader=load_ellipsoids)
+    raises_input_error(write(tmp_path / "ellipsoids.json", data), entry=entry, field=field, contains=words,
+                       loader=load_ellipsoids)
 
 
 def test_gt_kind_is_read_with_the_rest(tmp_path):

@@ -161,8 +161,8 @@ class EllipseDetector:
         tiles = tile_grid(sw, sh, int(self.config.tile_size), int(self.config.tile_overlap))
         whole = True
         if max_tiles is not None and len(tiles) > max_tiles:
-            centre = np.array([sw / 2.0, sh / 2.0])
-            dist = [np.linalg.norm(np.array([(t[0] + t[2]) / 2.0, (t[1] + t[3]) / 2.0]) - centre) for t in tiles]
+            center = np.array([sw / 2.0, sh / 2.0])
+            dist = [np.linalg.norm(np.array([(t[0] + t[2]) / 2.0, (t[1] + t[3]) / 2.0]) - center) for t in tiles]
             tiles = [tiles[i] for i in np.argsort(dist, kind="stable")[:max_tiles]]
             whole = False
         resize = resize_affine(w, h, sw, sh)

@@ -79,10 +79,10 @@ def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray
     e = np.asarray(ellipses, float).reshape(-1, 5)
     sc = np.asarray(scores, float).reshape(len(e))
     sg = np.asarray(sigmas, float).reshape(len(e), 5)
-    centre_sigma = np.sqrt(0.5 * (sg[:, 0] ** 2 + sg[:, 1] ** 2))
+    center_sigma = np.sqrt(0.5 * (sg[:, 0] ** 2 + sg[:, 1] ** 2))
     with np.errstate(invalid="ignore"):
         low = sc < config.seed_min_score
-        vague = centre_sigma > config.seed_max_sigma_rel * ellipse_mean_radius(e)
+        vague = center_sigma > config.seed_max_sigma_rel * ellipse_mean_radius(e)
     return low | vague
 
 
@@ -166,9 +166,9 @@ def ellipse_mean_radius(ellipses: np.ndarray) -> np.ndarray:
     return np.sqrt(e[..., 2] * e[..., 3])
 
 
-def centre_rays(camera: Camera, centres: np.ndarray) -> np.ndarray:
+def center_rays(camera: Camera, centers: np.ndarray) -> np.ndarray:
     """Unit world directions ``(N, 3)`` of the viewing rays through pixels ``(N, 2)``."""
-    c = np.asarray(centres, float).reshape(-1, 2)
+    c = np.asarray(centers, float).reshape(-1, 2)
     homog = np.concatenate([c, np.ones((len(c), 1))], axis=1)
     d_cam = np.linalg.solve(camera.K, homog.T).T
     d = d_cam @ camera.camera_to_world[:3, :3].T
@@ -226,7 +226,7 @@ class _Views:
         self.weak = [np.zeros(len(e), bool) for e in self.ellipses] if weak is None else [
             np.asarray(w, bool).reshape(len(e)) for w, e in zip(weak, self.ellipses)]
         self.sizes = [ellipse_mean_radius(e) for e in self.ellipses]
-        self.rays = [centre_rays(c, e[:, :2]) for c, e in zip(cameras, self.ellipses)]
+        self.rays = [center_rays(c, e[:, :2]) for c, e in zip(cameras, self.ellipses)]
         self.origins = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
         self.P = [c.P for c in cameras]
         self.focals = np.array([_focal(c) for c in cameras])
@@ -363,36 +363,36 @@ def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray], co
 
 
 def _correct_pair(views: _Views, i: int, j: int, det_i: np.ndarray, det_j: np.ndarray,
-                  centres: np.ndarray, radii: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                  centers: np.ndarray, radii: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Refine pair spheres: shift the observed centres by the sphere's perspective offset, re-triangulate, rescale."""
     obs = [views.ellipses[i][det_i], views.ellipses[j][det_j]]
     cams = [views.cameras[i], views.cameras[j]]
     projections = [views.P[i], views.P[j]]
     origins = np.stack([views.origins[i], views.origins[j]])
     for _ in range(iterations):
-        dirs, scale_logs, valid_all = [], [], np.ones(len(centres), bool)
+        dirs, scale_logs, valid_all = [], [], np.ones(len(centers), bool)
         for cam, p, e in zip(cams, projections, obs):
-            pred, valid = sphere_images(p, centres, radii)
+            pred, valid = sphere_images(p, centers, radii)
             valid_all &= valid
-            offset = np.where(valid[:, None], pred[:, :2] - cam.project(centres), 0.0)
-            dirs.append(centre_rays(cam, e[:, :2] - offset))
+            offset = np.where(valid[:, None], pred[:, :2] - cam.project(centers), 0.0)
+            dirs.append(center_rays(cam, e[:, :2] - offset))
             with np.errstate(divide="ignore", invalid="ignore"):
                 scale_logs.append(np.where(valid, np.log(ellipse_mean_radius(e) / np.where(valid, pred[:, 2], 1.0)), 0.0))
         d = np.stack(dirs, axis=1)  # (H, 2, 3)
         new_c = _triangulate(np.broadcast_to(origins, d.shape), d)
         new_r = radii * np.exp(0.5 * (scale_logs[0] + scale_logs[1]))
-        centres = np.where(valid_all[:, None], new_c, centres)
+        centers = np.where(valid_all[:, None], new_c, centers)
         radii = np.where(valid_all, new_r, radii)
-    return centres, radii
+    return centers, radii
 
 
 def match_cost(dc_px: np.ndarray, s_obs: np.ndarray, s_pred: np.ndarray, config: AssociationConfig) -> np.ndarray:
     """``max(dc - tol, 0) / s_pred + w * max(|log(s_obs / s_pred)| - tol / s_pred, 0)`` (dimensionless)."""
     tol = config.pixel_tolerance
     with np.errstate(divide="ignore", invalid="ignore"):
-        centre = np.maximum(dc_px - tol, 0.0) / s_pred
+        center = np.maximum(dc_px - tol, 0.0) / s_pred
         size = np.maximum(np.abs(np.log(s_obs / s_pred)) - tol / s_pred, 0.0)
-    return centre + config.size_weight * size
+    return center + config.size_weight * size
 
 
 @dataclass
@@ -403,7 +403,7 @@ class _Hypotheses:
     cost: np.ndarray
 
 
-def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
+def _verify(views: _Views, centers: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
     """Project every hypothesis into every view and keep the K nearest active detections with their costs.
 
     A detection farther than ``max_match_cost * s_pred + pixel_tolerance`` from the predicted centre costs more
@@ -412,14 +412,14 @@ def _verify(views: _Views, centres: np.ndarray, radii: np.ndarray, active: list[
     query with the largest radius of all, at a fraction of the cost: a few hypotheses near a camera have huge
     images). Only rows with two or more candidates under the gate are sorted by cost.
     """
-    h, v, k = len(centres), len(views), config.candidates_per_view
+    h, v, k = len(centers), len(views), config.candidates_per_view
     det = np.full((h, v, k), -1, dtype=np.int32)
     cost = np.full((h, v, k), np.inf)
     for view in range(v):
         tree = views.trees[view]
         if tree is None or h == 0:
             continue
-        pred, valid = sphere_images(views.P[view], centres, radii)
+        pred, valid = sphere_images(views.P[view], centers, radii)
         cam = views.cameras[view]
         inside = valid & (pred[:, 0] > -0.5 * cam.width) & (pred[:, 0] < 1.5 * cam.width)
         inside &= (pred[:, 1] > -0.5 * cam.height) & (pred[:, 1] < 1.5 * cam.height)
@@ -627,32 +627,32 @@ def _track_spheres(views: _Views, tracks: list[dict[int, int]], iterations: int 
     if t == 0:
         return np.zeros((0, 3)), np.zeros(0)
     w = np.zeros((t, v))
-    centres_px = np.zeros((t, v, 2))
+    centers_px = np.zeros((t, v, 2))
     sizes = np.ones((t, v))
     for ti, track in enumerate(tracks):
         for view, d in track.items():
             w[ti, view] = 1.0
-            centres_px[ti, view] = views.ellipses[view][d, :2]
+            centers_px[ti, view] = views.ellipses[view][d, :2]
             sizes[ti, view] = views.sizes[view][d]
     origins = np.broadcast_to(views.origins, (t, v, 3))
     offsets = np.zeros((t, v, 2))
     radii = None
-    centres = None
+    centers = None
     for _ in range(iterations + 1):
-        dirs = np.stack([centre_rays(views.cameras[view], centres_px[:, view] - offsets[:, view]) for view in range(v)], axis=1)
-        centres = _triangulate(origins, dirs, w)
-        dist = np.linalg.norm(centres[:, None, :] - views.origins[None], axis=-1)
+        dirs = np.stack([center_rays(views.cameras[view], centers_px[:, view] - offsets[:, view]) for view in range(v)], axis=1)
+        centers = _triangulate(origins, dirs, w)
+        dist = np.linalg.norm(centers[:, None, :] - views.origins[None], axis=-1)
         if radii is None:
             r_each = radius_from_apparent_size(sizes, dist, views.focals[None, :])
             radii = np.exp((w * np.log(np.maximum(r_each, 1e-12))).sum(1) / w.sum(1))
         logs = np.zeros((t, v))
         for view in range(v):
-            pred, valid = sphere_images(views.P[view], centres, radii)
+            pred, valid = sphere_images(views.P[view], centers, radii)
             ok = valid & (w[:, view] > 0)
-            offsets[ok, view] = pred[ok, :2] - views.cameras[view].project(centres[ok])
+            offsets[ok, view] = pred[ok, :2] - views.cameras[view].project(centers[ok])
             logs[ok, view] = np.log(sizes[ok, view] / pred[ok, 2])
         radii = radii * np.exp((w * logs).sum(1) / w.sum(1))
-    return centres, radii
+    return centers, radii
 
 
 def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np.ndarray], config: AssociationConfig) -> list[dict[int, int]]:
@@ -666,12 +666,12 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
     """
     if not tracks:
         return []
-    centres, radii = _track_spheres(views, tracks)
+    centers, radii = _track_spheres(views, tracks)
     new_tracks: list[dict[int, int]] = [{} for _ in tracks]
     n_visible = np.zeros(len(tracks), np.int64)
     for view in range(len(views)):
         cam = views.cameras[view]
-        pred, valid = sphere_images(views.P[view], centres, radii)
+        pred, valid = sphere_images(views.P[view], centers, radii)
         with np.errstate(invalid="ignore"):
             n_visible += valid & (pred[:, 0] >= 0) & (pred[:, 0] <= cam.width - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= cam.height - 1)
         cand = np.flatnonzero(free[view])
@@ -727,19 +727,19 @@ def _assign_component(e_row: list[int], e_col: list[int], e_cost: np.ndarray, ga
     return [(r_u[r], c_u[c]) for r, c in zip(rr.tolist(), cc.tolist()) if sub[r, c] < gate]
 
 
-def _merge_duplicate_spheres(centres: np.ndarray, radii: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+def _merge_duplicate_spheres(centers: np.ndarray, radii: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Keep one sphere per grid cell of side ``cell`` x the median radius (and radius bin of ~10 %).
 
     An object seen in many views is seeded by many view pairs with nearly the same
     sphere; verifying every copy would only repeat work.
     """
-    if len(centres) < 2 or cell <= 0:
-        return centres, radii
+    if len(centers) < 2 or cell <= 0:
+        return centers, radii
     side = cell * float(np.median(radii))
-    keys = np.concatenate([np.floor(centres / side), np.floor(np.log(radii) / 0.1)[:, None]], axis=1).astype(np.int64)
+    keys = np.concatenate([np.floor(centers / side), np.floor(np.log(radii) / 0.1)[:, None]], axis=1).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     first = np.sort(first)
-    return centres[first], radii[first]
+    return centers[first], radii[first]
 
 
 def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.ndarray], config: AssociationConfig,
@@ -753,8 +753,8 @@ def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.
         rs.append(r)
     if not cs:
         return []
-    centres, radii = _merge_duplicate_spheres(np.concatenate(cs), np.concatenate(rs), config.duplicate_cell)
-    hyp = _verify(views, centres, radii, active, config)
+    centers, radii = _merge_duplicate_spheres(np.concatenate(cs), np.concatenate(rs), config.duplicate_cell)
+    hyp = _verify(views, centers, radii, active, config)
     trial = [u.copy() for u in used]
     tracks = _greedy_accept(hyp, trial, MIN_TRACK_VIEWS)
     for _ in range(config.refinement_passes):

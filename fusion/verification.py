@@ -89,7 +89,7 @@ def member_residuals(projections: np.ndarray, ellipses: np.ndarray, ellipsoid: E
     """``|r|`` (N,) in pixels of each detection ``ellipses[k]`` against the ellipsoid's image by ``projections[k]``
     (N, 3, 4); inf where the ellipsoid has no image (the validity rule of :mod:`quadric_slam.projection`)."""
     image = project_dual_quadrics(projections, ellipsoid.dual_quadric())
-    d_c = image.centre - ellipses[:, :2]
+    d_c = image.center - ellipses[:, :2]
     d_s = sqrt_shape(image.shape) - sqrt_shape_matrix(np.asarray(ellipses, float))
     r = np.sqrt(np.sum(d_c * d_c, axis=1) + np.sum(d_s * d_s, axis=(1, 2)))
     return np.where(image.valid, r, np.inf)
@@ -337,16 +337,16 @@ class TrackVerifier:
         have = [i for i, f in enumerate(fits) if f.ellipsoid is not None]
         if len(have) < 2:
             return tracks, fits
-        centres = np.stack([fits[i].ellipsoid.center for i in have])
+        centers = np.stack([fits[i].ellipsoid.center for i in have])
         radii = np.array([float(np.exp(np.mean(np.log(fits[i].ellipsoid.radii)))) for i in have])
-        tree = cKDTree(centres)
+        tree = cKDTree(centers)
         pairs = tree.query_pairs(r=float(self.config.merge_center_fraction * radii.max()))
         gone: set[int] = set()
         for a, b in sorted(pairs):
             ia, ib = have[a], have[b]
             if ia in gone or ib in gone or set(tracks[ia]) & set(tracks[ib]):
                 continue
-            if np.linalg.norm(centres[a] - centres[b]) > self.config.merge_center_fraction * 0.5 * (radii[a] + radii[b]):
+            if np.linalg.norm(centers[a] - centers[b]) > self.config.merge_center_fraction * 0.5 * (radii[a] + radii[b]):
                 continue
             merged = {**tracks[ia], **tracks[ib]}
             fm = self.fit(merged)

@@ -45,12 +45,6 @@ class ConicImage:
     center: np.ndarray
     shape: np.ndarray
 
-    @property
-    def centre(self) -> np.ndarray:
-        """The old name of :attr:`center`, read by fusion/association.py, fusion/verification.py and
-        quadric_slam/quadric_factor.py until they say ``center`` (then this goes)."""
-        return self.center
-
 
 def dual_conic(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``C* = P Q* P^T`` (..., 3, 3) and the centre depth ``z = -(P Q*)[2,3]`` (...) for ``P`` (..., 3, 4),

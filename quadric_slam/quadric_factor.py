@@ -109,7 +109,7 @@ def residual_readback(image: ConicImage, with_map: bool = True) -> tuple[np.ndar
     """
     c = image.dual_conic.reshape(-1, 3, 3)
     valid = image.valid.reshape(-1)
-    x0, x1 = image.centre.reshape(-1, 2).T
+    x0, x1 = image.center.reshape(-1, 2).T
     m = image.shape.reshape(-1, 2, 2)
     m00, m01, m11 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
     delta = np.sqrt(m00 * m11 - m01 * m01)

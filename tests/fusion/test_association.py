@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from fusion.association import (
     AssociationConfig,
     associate,
-    centre_rays,
+    center_rays,
     choose_view_pairs,
     project_spheres,
 )
@@ -155,6 +155,6 @@ def test_triangulate_rays_recovers_point():
     scene = make_scene(8, n_objects=2, n_views=4)
     cams = list(scene.cameras.values())
     point = np.array([0.01, -0.02, 0.015])
-    dirs = np.stack([centre_rays(c, c.project(point)[None])[0] for c in cams])
+    dirs = np.stack([center_rays(c, c.project(point)[None])[0] for c in cams])
     origins = np.stack([c.center for c in cams])
     assert np.allclose(triangulate_rays(origins[None], dirs[None])[0], point, atol=1e-9)

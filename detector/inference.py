@@ -69,7 +69,8 @@ def _map_back(pred: dict, a_back: np.ndarray, score_thresh: float | None) -> dic
     sig = pred.get("sigmas")
     if sig is not None:
         # centre sigmas scale per axis; axis sigmas by the mean scale (sx == sy up to rounding)
-        sig = sig.detach().float().cpu().numpy().astype(float)[keep] * np.array([sx, sy, np.sqrt(sx * sy), np.sqrt(sx * sy), 1.0])
+        sig = (sig.detach().float().cpu().numpy().astype(float)[keep]
+               * np.array([sx, sy, np.sqrt(sx * sy), np.sqrt(sx * sy), 1.0]))
     return {"ellipses": ell, "scores": scores[keep], "visible_boxes": vis, "sigmas": sig}
 
 
@@ -214,7 +215,8 @@ class EllipseDetector:
             merged.append(merge_detections(part, [r["cut"] for r in part]))
         return merged
 
-    def _predict_native(self, images: list[np.ndarray], batch_size: int, scale: float | None) -> list[tuple[dict, float]]:
+    def _predict_native(self, images: list[np.ndarray], batch_size: int,
+                        scale: float | None) -> list[tuple[dict, float]]:
         fruit_px = float(self.config.fruit_px)
         scales: list[float] = [float(scale)] * len(images) if scale is not None else [1.0] * len(images)
         final: list[dict | None] = [None] * len(images)

@@ -7,10 +7,10 @@ image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found),
 few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
 inside the band the model was trained on votes for the objects' native size. The probe with the
 largest support wins (the sum of its votes' scores, each weighted by how close its size is to
-``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the working scale brings the median native size of its votes
-to ``fruit_px`` (:func:`choose_working_scale`). A working scale close to the winning probe's
-(``SNAP_DOWN`` / ``SNAP_UP``) is snapped to it, so a probe that covered the whole image is reused as
-the final pass.
+``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the
+working scale brings the median native size of its votes to ``fruit_px`` (:func:`choose_working_scale`).
+A working scale close to the winning probe's (``SNAP_DOWN`` / ``SNAP_UP``) is snapped to it, so a
+probe that covered the whole image is reused as the final pass.
 
 With no confident detection at any probe, the image is taken at native scale.
 """

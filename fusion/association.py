@@ -65,11 +65,12 @@ from .verification import TrackVerifier, VerificationConfig
 
 MIN_TRACK_VIEWS = 2  # a track: detections of one object in at least two views (what two views fix)
 MIN_STRONG_MEMBERS = 2  # an object is founded by at least two detections that are not weak
-WEAK_REASON = (f"no consistent detection of the same object in another view with at least {MIN_STRONG_MEMBERS} strong ones "
-               "(a low-score or high-sigma detection may join an object but never founds one)")
+WEAK_REASON = (f"no consistent detection of the same object in another view with at least {MIN_STRONG_MEMBERS} "
+               "strong ones (a low-score or high-sigma detection may join an object but never founds one)")
 
 
-def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray, config: "AssociationConfig") -> np.ndarray:
+def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray,
+                    config: "AssociationConfig") -> np.ndarray:
     """Weak flags (N,) of one view's detections: score below ``seed_min_score`` or centre sigma above
     ``seed_max_sigma_rel`` x the ellipse's mean radius ``sqrt(a b)``.
 
@@ -262,7 +263,8 @@ def choose_view_pairs(cameras: list[Camera], config: AssociationConfig) -> list[
     return sorted(chosen)
 
 
-def _epipolar_candidates(views: _Views, i: int, j: int, ai: np.ndarray, aj: np.ndarray, config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+def _epipolar_candidates(views: _Views, i: int, j: int, ai: np.ndarray, aj: np.ndarray,
+                         config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
     """Candidate pairs ``(a in ai, b in aj)`` whose centre rays lie in nearly the same epipolar plane.
 
     Every plane through the baseline ``o_i -> o_j`` is an epipolar plane; a ray's
@@ -319,7 +321,8 @@ def _rank_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
     return rank
 
 
-def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray], config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray],
+                     config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
     """Sphere hypotheses ``(centres (H, 3), radii (H,))`` from the gated detection pairs of views i and j.
 
     Vectorised over all candidate pairs at once (see :func:`_epipolar_candidates`).
@@ -377,7 +380,8 @@ def _correct_pair(views: _Views, i: int, j: int, det_i: np.ndarray, det_j: np.nd
             offset = np.where(valid[:, None], pred[:, :2] - cam.project(centers), 0.0)
             dirs.append(center_rays(cam, e[:, :2] - offset))
             with np.errstate(divide="ignore", invalid="ignore"):
-                scale_logs.append(np.where(valid, np.log(ellipse_mean_radius(e) / np.where(valid, pred[:, 2], 1.0)), 0.0))
+                scale_logs.append(np.where(valid,
+                                           np.log(ellipse_mean_radius(e) / np.where(valid, pred[:, 2], 1.0)), 0.0))
         d = np.stack(dirs, axis=1)  # (H, 2, 3)
         new_c = _triangulate(np.broadcast_to(origins, d.shape), d)
         new_r = radii * np.exp(0.5 * (scale_logs[0] + scale_logs[1]))
@@ -403,7 +407,8 @@ class _Hypotheses:
     cost: np.ndarray
 
 
-def _verify(views: _Views, centers: np.ndarray, radii: np.ndarray, active: list[np.ndarray], config: AssociationConfig) -> _Hypotheses:
+def _verify(views: _Views, centers: np.ndarray, radii: np.ndarray, active: list[np.ndarray],
+            config: AssociationConfig) -> _Hypotheses:
     """Project every hypothesis into every view and keep the K nearest active detections with their costs.
 
     A detection farther than ``max_match_cost * s_pred + pixel_tolerance`` from the predicted centre costs more
@@ -538,7 +543,8 @@ def _distinct_candidates(hyp: _Hypotheses, gdet: np.ndarray, used_flat: np.ndarr
     keep = np.flatnonzero(support >= min_views)
     if len(keep) == 0:
         return keep, slot[keep], ccost[keep]
-    best = np.where(slot[keep] >= 0, np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
+    best = np.where(slot[keep] >= 0,
+                    np.take_along_axis(hyp.det[keep], np.maximum(slot[keep], 0)[..., None], -1)[..., 0], -1)
     order = np.lexsort((mean_cost[keep], -support[keep]))
     live = np.sort(keep[order][_first_of_equal_rows(best[order])])
     return live, slot[live], ccost[live]
@@ -550,7 +556,8 @@ _ROW_HASH_WEIGHTS = np.random.default_rng(0).integers(0, 2**63, 64, dtype=np.uin
 def _first_of_equal_rows(rows: np.ndarray) -> np.ndarray:
     """Positions of the first occurrence of each distinct row of ``rows`` (N, V) ints >= -1, in no particular order:
     ``np.unique(rows, axis=0, return_index=True)[1]``'s set, found by a hash of each row (a wrapping ``uint64``
-    weighted sum, random odd weights) and a stable sort, which is checked: rows with the same hash must be equal, else ``np.unique``."""
+    weighted sum, random odd weights) and a stable sort, which is checked: rows with the same hash must be equal,
+    else ``np.unique``."""
     weights = _ROW_HASH_WEIGHTS[: rows.shape[1]] if rows.shape[1] <= len(_ROW_HASH_WEIGHTS) else np.random.default_rng(
         0).integers(0, 2**63, rows.shape[1], dtype=np.uint64) * np.uint64(2) + np.uint64(1)
     key = ((rows + 1).astype(np.uint64) * weights).sum(axis=1, dtype=np.uint64)
@@ -639,7 +646,8 @@ def _track_spheres(views: _Views, tracks: list[dict[int, int]], iterations: int 
     radii = None
     centers = None
     for _ in range(iterations + 1):
-        dirs = np.stack([center_rays(views.cameras[view], centers_px[:, view] - offsets[:, view]) for view in range(v)], axis=1)
+        dirs = np.stack([center_rays(views.cameras[view], centers_px[:, view] - offsets[:, view])
+                         for view in range(v)], axis=1)
         centers = _triangulate(origins, dirs, w)
         dist = np.linalg.norm(centers[:, None, :] - views.origins[None], axis=-1)
         if radii is None:
@@ -655,7 +663,8 @@ def _track_spheres(views: _Views, tracks: list[dict[int, int]], iterations: int 
     return centers, radii
 
 
-def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np.ndarray], config: AssociationConfig) -> list[dict[int, int]]:
+def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np.ndarray],
+                      config: AssociationConfig) -> list[dict[int, int]]:
     """Re-match every track in every view by a Hungarian assignment (``linear_sum_assignment``).
 
     Each track's sphere is triangulated from all its current detections; in each
@@ -673,7 +682,8 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
         cam = views.cameras[view]
         pred, valid = sphere_images(views.P[view], centers, radii)
         with np.errstate(invalid="ignore"):
-            n_visible += valid & (pred[:, 0] >= 0) & (pred[:, 0] <= cam.width - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= cam.height - 1)
+            n_visible += (valid & (pred[:, 0] >= 0) & (pred[:, 0] <= cam.width - 1)
+                          & (pred[:, 1] >= 0) & (pred[:, 1] <= cam.height - 1))
         cand = np.flatnonzero(free[view])
         if len(cand) == 0:
             continue
@@ -707,7 +717,8 @@ def reassign_per_view(views: _Views, tracks: list[dict[int, int]], free: list[np
         order = shared[np.argsort(edge_comp[shared], kind="stable")]
         bounds = np.flatnonzero(np.diff(edge_comp[order])) + 1
         for group in np.split(order, bounds) if len(order) else []:
-            for r, c in _assign_component(e_row[group].tolist(), e_col[group].tolist(), e_cost[group], config.max_match_cost):
+            for r, c in _assign_component(e_row[group].tolist(), e_col[group].tolist(), e_cost[group],
+                                          config.max_match_cost):
                 new_tracks[int(rows[r])][view] = int(cand[c])
     return [t for t, nv in zip(new_tracks, n_visible)
             if len(t) >= MIN_TRACK_VIEWS and len(t) >= config.min_support_fraction * nv]
@@ -831,7 +842,8 @@ def associate(
     reasons: dict[tuple[int, int], str] = {}
     for ti in small:  # known-id objects seen in too few views
         for view, d in tracks[ti].items():
-            reasons[(view, d)] = f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), fewer than {MIN_TRACK_VIEWS}"
+            reasons[(view, d)] = (f"object_id {ids[ti]} is seen in {len(tracks[ti])} view(s), "
+                                  f"fewer than {MIN_TRACK_VIEWS}")
     for tr in weak_only:
         for view, d in tr.items():
             reasons[(view, d)] = WEAK_REASON
@@ -848,6 +860,7 @@ def associate(
     for view, mask in enumerate(in_track):
         for d in np.flatnonzero(~mask):
             result.unassigned.append((view, int(d)))
-            default = WEAK_REASON if views.weak[view][d] else "no consistent detection of the same object in another view"
+            default = (WEAK_REASON if views.weak[view][d]
+                       else "no consistent detection of the same object in another view")
             result.unassigned_reason.append(reasons.get((view, int(d)), default))
     return result

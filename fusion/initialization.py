@@ -94,7 +94,8 @@ class InitializationResult:
 
     ``method``: ``'linear'`` (the SVD solve, possibly with clamped eigenvalues), ``'linear-shrunk'``
     (radii shrunk to keep it in front of every camera), ``'linear-regularised'`` (``-shrunk``) (the
-    ridge solve of an ill-conditioned fit), ``'sphere-fallback'`` (triangulated centre, rough radius). ``clamped``: eigenvalues were clamped. ``singular_values``: of the normalised system.
+    ridge solve of an ill-conditioned fit), ``'sphere-fallback'`` (triangulated centre, rough radius).
+    ``clamped``: eigenvalues were clamped. ``singular_values``: of the normalised system.
     """
 
     ellipsoid: Ellipsoid
@@ -132,7 +133,8 @@ class CameraStack:
 
     def take(self, idx) -> "CameraStack":
         idx = np.asarray(idx, np.int64)
-        return CameraStack(self.K[idx], self.P[idx], self.world_to_camera[idx], self.camera_to_world[idx], self.centers[idx])
+        return CameraStack(self.K[idx], self.P[idx], self.world_to_camera[idx], self.camera_to_world[idx],
+                           self.centers[idx])
 
     def __len__(self) -> int:
         return len(self.K)
@@ -341,7 +343,8 @@ def initialize_ellipsoid(
     every camera.
     """
     return initialize_ellipsoid_detailed(
-        cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg, camera_stack=camera_stack
+        cameras, ellipses, allow_two_views=allow_two_views, min_ray_angle_deg=min_ray_angle_deg,
+        camera_stack=camera_stack
     ).ellipsoid
 
 

@@ -79,7 +79,8 @@ class VerificationConfig:
     validation scenes (data/val3d_{128,512}, shipped detector): 2 px / 0.1 rejected a tenth of the true two-view
     fruit of real detections (recall 71 % against 77 %); 6 px / 0.3 let more false pairs through (precision 0.887)."""
     tangency_rel: float = 0.2
-    """Two-view test: discrepancy forgiven regardless of size (the gate is ``tangency_rel + tangency_tol_px / (2 s)``)."""
+    """Two-view test: discrepancy forgiven regardless of size (the gate is
+    ``tangency_rel + tangency_tol_px / (2 s)``)."""
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -161,7 +162,8 @@ def tangency_passes(cam_i: Camera, cam_j: Camera, ellipse_i: np.ndarray, ellipse
                     config: VerificationConfig) -> bool:
     """Two detections pass the epipolar tangency test: discrepancy <= ``tangency_rel + tangency_tol_px / (2 s)``."""
     s = min(float(np.sqrt(ellipse_i[2] * ellipse_i[3])), float(np.sqrt(ellipse_j[2] * ellipse_j[3])))
-    return epipolar_tangency_discrepancy(cam_i, cam_j, ellipse_i, ellipse_j) <= config.tangency_rel + config.tangency_tol_px / (2 * s)
+    return (epipolar_tangency_discrepancy(cam_i, cam_j, ellipse_i, ellipse_j)
+            <= config.tangency_rel + config.tangency_tol_px / (2 * s))
 
 
 # ----------------------------------------------------------------------------- tracks
@@ -210,7 +212,8 @@ class TrackVerifier:
                 by_count.setdefault(len(tr), []).append(ti)
         for group in by_count.values():
             views = np.array([sorted(tracks[ti]) for ti in group], np.int64)
-            ell = np.stack([np.stack([self.ellipses[v][tracks[ti][v]] for v in vs]) for ti, vs in zip(group, views.tolist())])
+            ell = np.stack([np.stack([self.ellipses[v][tracks[ti][v]] for v in vs])
+                            for ti, vs in zip(group, views.tolist())])
             solved = initialize_ellipsoids_common(self.stack, views, ell)
             for ti, vs, e_obs, e in zip(group, views.tolist(), ell, solved):
                 if e is not None:
@@ -220,9 +223,11 @@ class TrackVerifier:
 
     def _two_view_ok(self, track: dict[int, int]) -> bool:
         (vi, di), (vj, dj) = sorted(track.items())
-        return tangency_passes(self.cameras[vi], self.cameras[vj], self.ellipses[vi][di], self.ellipses[vj][dj], self.config)
+        return tangency_passes(self.cameras[vi], self.cameras[vj], self.ellipses[vi][di], self.ellipses[vj][dj],
+                               self.config)
 
-    def verify(self, tracks: list[dict[int, int]], free: list[np.ndarray]) -> tuple[list[dict[int, int]], list[Ellipsoid | None]]:
+    def verify(self, tracks: list[dict[int, int]],
+               free: list[np.ndarray]) -> tuple[list[dict[int, int]], list[Ellipsoid | None]]:
         """Repair, merge and test ``tracks``; ``free[v]`` marks the detections open to association.
 
         Returns the tracks (each with >= 2 views) and, per track, its fitted ellipsoid
@@ -255,7 +260,8 @@ class TrackVerifier:
         m = np.array(list(fit.misfit.values()))
         if len(m) < 3 or m.max() <= self.config.repair_above:
             return False
-        return bool(m.max() > 1.0 or len(m) <= self.config.few_views or m.max() > self.config.outlier_ratio * np.median(m))
+        return bool(m.max() > 1.0 or len(m) <= self.config.few_views
+                    or m.max() > self.config.outlier_ratio * np.median(m))
 
     def _owners(self, tracks: list[dict[int, int]]) -> list[dict[int, int]]:
         owner: list[dict[int, int]] = [dict() for _ in self.cameras]
@@ -277,7 +283,8 @@ class TrackVerifier:
             radius = self.config.tol_px + self.config.ambiguity_rel * float(np.sqrt(e_d[2] * e_d[3]))
             dist, idx = self.trees[v].query(e_d[:2], k=min(self.config.neighbours + 1, self.trees[v].n),
                                             distance_upper_bound=radius)
-            cands = [int(c) for c, dd in zip(np.atleast_1d(idx), np.atleast_1d(dist)) if np.isfinite(dd) and c != d and free[v][c]]
+            cands = [int(c) for c, dd in zip(np.atleast_1d(idx), np.atleast_1d(dist))
+                     if np.isfinite(dd) and c != d and free[v][c]]
             for c in self._closer_to_fit(fits[t].ellipsoid, v, d, cands):
                 u = owner[v].get(c)
                 if u is None:  # replace with an unassigned detection (the old one becomes unassigned)
@@ -346,7 +353,8 @@ class TrackVerifier:
             ia, ib = have[a], have[b]
             if ia in gone or ib in gone or set(tracks[ia]) & set(tracks[ib]):
                 continue
-            if np.linalg.norm(centers[a] - centers[b]) > self.config.merge_center_fraction * 0.5 * (radii[a] + radii[b]):
+            if (np.linalg.norm(centers[a] - centers[b])
+                    > self.config.merge_center_fraction * 0.5 * (radii[a] + radii[b])):
                 continue
             merged = {**tracks[ia], **tracks[ib]}
             fm = self.fit(merged)

@@ -216,7 +216,8 @@ def project_views(
     b3 = b[:, :, :3]
     out.j_log_radii = lmap @ ((2.0 * r2)[:, None, :] * b3[:, _VI] * b3[:, _VJ])
     if camera_jacobian:
-        db_cam = (k_mat @ (_GEN_TOP_ROWS @ a).reshape(n, 3, 24)).reshape(n, 18, 4)  # [(i, k), q] = (K [I|0] G_k A)[i, q]
+        # [(i, k), q] = (K [I|0] G_k A)[i, q]
+        db_cam = (k_mat @ (_GEN_TOP_ROWS @ a).reshape(n, 3, 24)).reshape(n, 18, 4)
         x = (db_cam @ bd_t).reshape(n, 3, 6, 3)
         out.j_camera = -(lmap @ _vech_sym(x))
     return out
@@ -365,7 +366,8 @@ def robust_weights(norms: np.ndarray, robust: str = "huber", robust_k: float = 1
         return np.ones_like(e), 0.5 * e * e
     if kind == "huber":
         inner = e <= k
-        return np.sqrt(np.where(inner, 1.0, k / np.where(inner, 1.0, e))), np.where(inner, 0.5 * e * e, k * (e - 0.5 * k))
+        return (np.sqrt(np.where(inner, 1.0, k / np.where(inner, 1.0, e))),
+                np.where(inner, 0.5 * e * e, k * (e - 0.5 * k)))
     if kind == "cauchy":
         return np.sqrt(k * k / (k * k + e * e)), 0.5 * k * k * np.log1p(e * e / (k * k))
     raise ValueError(f"robust must be 'huber', 'cauchy' or 'none', got {robust!r}")
@@ -542,5 +544,6 @@ class ObjectFactorBatch:
 
     def factors(self) -> list[gtsam.CustomFactor]:
         """One ``gtsam.CustomFactor`` per object (keys: its pose, its log-radii), in the order of ``keys``."""
-        return [gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5 * n), gtsam.KeyVector(list(k)), self._error_function(i))
+        return [gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5 * n), gtsam.KeyVector(list(k)),
+                                   self._error_function(i))
                 for i, (k, n) in enumerate(zip(self.keys, self.sizes))]

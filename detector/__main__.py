@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from quadric_slam.errors import InputError, check_output_file, positive_float, report_internal_error
+from quadric_slam.errors import InputError, check_output_file, positive_float, run_command
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 PROG = "python -m detector"
@@ -127,28 +127,23 @@ def positive_int(text: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        if args.command == "train":
-            from .train import run_from_args
+    return run_command(PROG, lambda: _run(args))
 
-            return run_from_args(args)
-        if args.command == "export":
-            from .weights_io import export_weights
 
-            paths = export_weights(args.weights, args.out, args.fp16)
-            print(f"wrote {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB) and {paths[1]}")
-            return 0
-        if args.command in ("detect", "evaluate"):
-            check_output_file(args.out, "--out")
-        return _detect(args) if args.command == "detect" else _evaluate(args)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
-        return report_internal_error(PROG, exc)
+def _run(args: argparse.Namespace) -> int:
+    if args.command == "train":
+        from .train import run_from_args
+
+        return run_from_args(args)
+    if args.command == "export":
+        from .weights_io import export_weights
+
+        paths = export_weights(args.weights, args.out, args.fp16)
+        print(f"wrote {paths[0]} ({paths[0].stat().st_size / 1e6:.1f} MB) and {paths[1]}")
+        return 0
+    if args.command in ("detect", "evaluate"):
+        check_output_file(args.out, "--out")
+    return _detect(args) if args.command == "detect" else _evaluate(args)
 
 
 if __name__ == "__main__":

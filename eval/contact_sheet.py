@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 
 from .coco_io import write_png_atomic
 
@@ -103,14 +103,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.n < 1 or args.cols < 1 or args.scale < 1:
         p.error("--n, --cols and --scale must be >= 1")
-    try:
+
+    def body() -> int:
         sheet = contact_sheet(args.set, args.n, args.cols, args.scale, args.seed)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    write_png_atomic(args.out, sheet, compression=9)
-    print(f"wrote {args.out}")
-    return 0
+        write_png_atomic(args.out, sheet, compression=9)
+        print(f"wrote {args.out}")
+        return 0
+
+    return run_command("python -m eval contact-sheet", body)
 
 
 if __name__ == "__main__":

@@ -62,7 +62,7 @@ import numpy as np
 from detector.augment import output_size, resize_affine, transform_ellipses
 from quadric_slam.detection_metrics import ImageDetections, detection_metrics, threshold_range
 from quadric_slam.ellipse import normalize_ellipses, wrap_angle_half_pi
-from quadric_slam.errors import GeometryError, InputError
+from quadric_slam.errors import GeometryError, InputError, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .coco_io import CATEGORY, encode_rle, rasterized_ellipse_masks, visible_box, write_png_atomic
@@ -562,7 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def body() -> int:
         from detector.train import read_train_config
 
         cfg = read_train_config(args.config)
@@ -577,11 +578,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         summary = cross_validate(args.fddb_root, args.folds_dir, args.out, cfg, folds, device=args.device,
                                  max_iters=args.max_iters, progress=not args.no_progress)
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(json.dumps(summary["table"], indent=2))
-    return 0
+        print(json.dumps(summary["table"], indent=2))
+        return 0
+
+    return run_command("python -m eval fddb-cv", body, failures=(RuntimeError,))

@@ -39,7 +39,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 
 from .fddb import parse_folds
 from .table_rows import row_by_key
@@ -139,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def body() -> int:
         keys = [k.strip() for k in args.rows.split(",") if k.strip()]
         bad = [k for k in keys if k not in FDDB_ROWS]
         if bad or not keys:
@@ -153,13 +154,9 @@ def main(argv: list[str] | None = None) -> int:
 
             out = render_table(args.runs, args.results, args.profile)
             print(f"wrote {out}")
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    return 0
+        return 0
+
+    return run_command("python -m eval fddb-table", body, failures=(RuntimeError,))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from quadric_slam.errors import InputError, check_output_file, report_internal_error
+from quadric_slam.errors import InputError, check_output_file, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .metrics import PRESETS, compute_metrics, load_ground_truth, load_predictions, metrics_markdown
@@ -76,50 +76,40 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
-        return report_internal_error(PROG, exc)
+    return run_command(PROG, lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        settings = dict(PRESETS[args.preset]) if args.preset else dict(DEFAULTS)
-        angle_step = settings["angle_range_deg"][2]
-        if args.iou:
-            settings["iou_range"] = parse_range(args.iou, 0.05, "--iou")
-        if args.angles:
-            settings["angle_range_deg"] = parse_range(args.angles, angle_step, "--angles", (0.0, 180.0))
-        if args.mr_angles:
-            settings["mr_angle_range_deg"] = parse_range(args.mr_angles, angle_step, "--mr-angles", (0.0, 180.0))
-        elif args.angles:
-            settings["mr_angle_range_deg"] = None
-        if args.default_iou is not None:
-            if not 0 < args.default_iou <= 1:
-                raise InputError("command line", "--default-iou", None, "must be in (0, 1]")
-            settings["default_iou"] = args.default_iou
-        elif args.iou:
-            settings["default_iou"] = None
-        if args.max_dets < 1:
-            raise InputError("command line", "--max-dets", None, "must be >= 1")
-        md_path = args.md or (str(Path(args.out).with_suffix(".md")) if args.out else None)
-        for option, path in (("--out", args.out), ("--md", md_path)):
-            if path:
-                check_output_file(path, option)
-        gt = load_ground_truth(args.gt)
-        preds = load_predictions(args.pred, gt)
-        start = time.perf_counter()
-        metrics = compute_metrics(gt, preds, settings["iou_range"], settings["angle_range_deg"],
-                                  settings["default_iou"], mr_angle_range_deg=settings["mr_angle_range_deg"],
-                                  max_dets=args.max_dets)
-        elapsed = time.perf_counter() - start
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    settings = dict(PRESETS[args.preset]) if args.preset else dict(DEFAULTS)
+    angle_step = settings["angle_range_deg"][2]
+    if args.iou:
+        settings["iou_range"] = parse_range(args.iou, 0.05, "--iou")
+    if args.angles:
+        settings["angle_range_deg"] = parse_range(args.angles, angle_step, "--angles", (0.0, 180.0))
+    if args.mr_angles:
+        settings["mr_angle_range_deg"] = parse_range(args.mr_angles, angle_step, "--mr-angles", (0.0, 180.0))
+    elif args.angles:
+        settings["mr_angle_range_deg"] = None
+    if args.default_iou is not None:
+        if not 0 < args.default_iou <= 1:
+            raise InputError("command line", "--default-iou", None, "must be in (0, 1]")
+        settings["default_iou"] = args.default_iou
+    elif args.iou:
+        settings["default_iou"] = None
+    if args.max_dets < 1:
+        raise InputError("command line", "--max-dets", None, "must be >= 1")
+    md_path = args.md or (str(Path(args.out).with_suffix(".md")) if args.out else None)
+    for option, path in (("--out", args.out), ("--md", md_path)):
+        if path:
+            check_output_file(path, option)
+    gt = load_ground_truth(args.gt)
+    preds = load_predictions(args.pred, gt)
+    start = time.perf_counter()
+    metrics = compute_metrics(gt, preds, settings["iou_range"], settings["angle_range_deg"],
+                              settings["default_iou"], mr_angle_range_deg=settings["mr_angle_range_deg"],
+                              max_dets=args.max_dets)
+    elapsed = time.perf_counter() - start
     print(json.dumps(metrics, indent=2))
     print(f"evaluated {len(gt.image_ids)} images in {elapsed:.2f} s", file=sys.stderr)
     try:

@@ -65,7 +65,7 @@ from detector.records import prediction_to_coco
 from quadric_slam.detection_metrics import (COCO_IOU_THRESHOLDS, Criteria, DetectionEvaluator, ImageDetections,
                                             box_iou_matrix)
 from quadric_slam.ellipse import ellipse_bbox
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 #: GT boxes with a side under this many px are ignore regions (Pear640's slivers at crop edges).
@@ -514,7 +514,8 @@ def _check_args(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = Path(args.out)
-    try:
+
+    def body() -> int:
         _check_args(args)
         from detector.dataset import read_ellipse_coco
         from detector.inference import EllipseDetector
@@ -539,28 +540,27 @@ def main(argv: list[str] | None = None) -> int:
                         "timing": timing,
                         "command": command_line(["-m", "eval", "real-photos", *(argv or sys.argv[2:])])})
         figure = detections_figure(records, results, args.figure, args.score_thresh) if args.figure else None
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        from .coco_io import write_png_atomic
+        try:
+            from .coco_io import write_png_atomic
 
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "predictions.json", results)
-        atomic_write_json(out / "metrics.json", metrics)
-        atomic_write_text(out / "metrics.md", metrics_markdown(metrics))
-        if figure is not None:
-            write_png_atomic(out / "detections.png", figure)
-    except OSError as e:
-        print(f"error: cannot write {e.filename or out}: {e.strerror}", file=sys.stderr)
-        return 1
-    t = metrics["at_threshold"]
-    em = metrics["ellipse_metrics"] or {}
-    print(f"{metrics['n_images']} images: P {_fmt(t['precision'], True)} R {_fmt(t['recall'], True)} "
-          f"F1 {_fmt(t['f1'], True)} (score >= {args.score_thresh:g}, IoU >= {args.iou:g}); box AP50 "
-          f"{_fmt(metrics['box_ap']['AP50'])}; AP_star {_fmt(em.get('AP_star'))}; "
-          f"{_fmt_s(timing['seconds_per_image'])} s/image; mean scale {_fmt_s(timing['mean_scale'])} -> {out}")
-    return 0
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(out / "predictions.json", results)
+            atomic_write_json(out / "metrics.json", metrics)
+            atomic_write_text(out / "metrics.md", metrics_markdown(metrics))
+            if figure is not None:
+                write_png_atomic(out / "detections.png", figure)
+        except OSError as e:
+            print(f"error: cannot write {e.filename or out}: {e.strerror}", file=sys.stderr)
+            return 1
+        t = metrics["at_threshold"]
+        em = metrics["ellipse_metrics"] or {}
+        print(f"{metrics['n_images']} images: P {_fmt(t['precision'], True)} R {_fmt(t['recall'], True)} "
+              f"F1 {_fmt(t['f1'], True)} (score >= {args.score_thresh:g}, IoU >= {args.iou:g}); box AP50 "
+              f"{_fmt(metrics['box_ap']['AP50'])}; AP_star {_fmt(em.get('AP_star'))}; "
+              f"{_fmt_s(timing['seconds_per_image'])} s/image; mean scale {_fmt_s(timing['mean_scale'])} -> {out}")
+        return 0
+
+    return run_command("python -m eval real-photos", body)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from quadric_slam.ellipse import abs_angle_difference, normalize_ellipses
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .table_rows import _COMMON, _LEAN_MODEL
@@ -254,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     strategies = [k for k in STRATEGIES if k in args.strategies]
     if not strategies or min(iters.values()) < 1 or args.test_images < 1:
         ap.error("--strategies needs some of a-e; --iters and --test-images must be >= 1")
-    try:
+
+    def body() -> int:
         for data_name, folder in DATA.items():
             for split in ("train", "test"):
                 if not (Path(folder) / split / "annotations.json").is_file():
@@ -277,10 +278,9 @@ def main(argv: list[str] | None = None) -> int:
             if doc is None:
                 doc = json.loads(out.with_suffix(".json").read_text())
             render_study(doc, out)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return run_command("python -m eval regression-study", body)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 from .metrics import _header
@@ -184,26 +184,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def body() -> int:
         labels = args.labels or [Path(r).resolve().parent.name for r in args.results]
         if len(labels) != len(args.results):
             raise InputError("command line", "--labels", None,
                              f"{len(labels)} labels for {len(args.results)} results files (one each)")
         entries = [(label, load_results(r)) for label, r in zip(labels, args.results)]
         md, obj = rof_table(entries)
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out, md)
-        atomic_write_json(out.with_suffix(".json"), obj)
-    except OSError as e:
-        print(f"error: cannot write {e.filename or out}: {e.strerror}", file=sys.stderr)
-        return 1
-    print(f"wrote {out} and {out.with_suffix('.json')}")
-    return 0
+        out = Path(args.out)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out, md)
+            atomic_write_json(out.with_suffix(".json"), obj)
+        except OSError as e:
+            print(f"error: cannot write {e.filename or out}: {e.strerror}", file=sys.stderr)
+            return 1
+        print(f"wrote {out} and {out.with_suffix('.json')}")
+        return 0
+
+    return run_command("python -m eval rof-table", body)
 
 
 if __name__ == "__main__":

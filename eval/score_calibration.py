@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, run_command
 from quadric_slam.scene_io import atomic_write_json
 
 THRESHOLDS = np.round(np.arange(0.05, 0.99, 0.01), 2)
@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", nargs="+", required=True, help="real-photos output folders of validation splits")
     ap.add_argument("--write", action="store_true", help="store the new score_logit_shift in the weights' JSON")
     args = ap.parse_args(argv)
-    try:
+
+    def body() -> int:
         from detector.weights_io import config_path_for, read_weights_config
 
         config, meta = read_weights_config(args.weights)
@@ -104,10 +105,9 @@ def main(argv: list[str] | None = None) -> int:
                 "command": "python -m eval calibrate-scores " + " ".join(argv if argv is not None else sys.argv[2:])}
             atomic_write_json(path, doc)
             print(f"wrote {path}")
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return run_command("python -m eval calibrate-scores", body)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from quadric_slam.camera import Camera
-from quadric_slam.errors import InputError, check_output_dir, check_output_file, positive_float, report_internal_error
+from quadric_slam.errors import InputError, check_output_dir, check_output_file, positive_float, run_command
 from quadric_slam.scene_io import (
     Detection,
     atomic_write_json,
@@ -440,16 +440,7 @@ def _main(argv: list[str] | None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: usage errors exit 2, --help exits 0
         return int(exc.code or 0)
-    try:
-        return run(args)
-    except InputError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
-        return report_internal_error(PROG, exc)
+    return run_command(PROG, lambda: run(args), error_prefix=f"{PROG}: error: ")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@ the field, e.g. ``poses.json: views[2].camera_to_world: not a rotation``.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 
 class InputError(ValueError):
     """Bad user input: names the file, the entry and the field."""
@@ -54,6 +56,32 @@ def report_internal_error(prog: str, exc: BaseException) -> int:
     if os.environ.get(DEBUG_ENV) == "1":
         traceback.print_exception(exc)
     return 1
+
+
+def run_command(prog: str, body: Callable[[], int], *, error_prefix: str = "error: ",
+                failures: tuple[type[Exception], ...] = ()) -> int:
+    """Run a command's ``body`` and turn what it raises into the project's exit statuses.
+
+    ``body()`` returns the exit status. An :class:`InputError` (the user's mistake) prints one line,
+    ``{error_prefix}{message}``, and gives 2; an exception of a type in ``failures`` (a run that failed
+    in a way the user can act on, e.g. a training run that diverged) prints the same line and gives 1;
+    Ctrl-C prints ``{prog}: interrupted`` and gives 130; anything else is a fault of our own
+    (:func:`report_internal_error`: one line, exit status 1)."""
+    import sys
+
+    try:
+        return body()
+    except InputError as exc:
+        print(f"{error_prefix}{exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except failures as exc:
+        print(f"{error_prefix}{exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # a fault of our own: one line (the traceback with ELLIPSE_RCNN_DEBUG=1)
+        return report_internal_error(prog, exc)
 
 
 def check_output_file(path: str, flag: str, *, folder_checked: bool = False) -> None:

@@ -32,7 +32,7 @@ import torch
 from .augment import compose_affine, invert_affine, output_size, resize_affine, shift_affine, transform_ellipses
 from .dataset import image_to_tensor
 from .inference_speed import prepare_for_inference
-from .scale_choice import Probe, choose_working_scale, probe_scales
+from .scale_choice import Probe, choose_working_scale, probe_scales, probe_settles
 from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights
 
@@ -215,6 +215,21 @@ class EllipseDetector:
             merged.append(merge_detections(part, [r["cut"] for r in part]))
         return merged
 
+    def _run_probes(self, images: list[np.ndarray], jobs: list[tuple[int, float]], batch_size: int,
+                    probes: list[list[Probe]], merged: dict[tuple[int, float], dict]) -> None:
+        """Probe passes ``(image index, scale)``, batched together; appends each :class:`Probe` to
+        ``probes[k]`` and keeps its detections in ``merged[(k, scale)]``."""
+        groups, meta = [], []
+        for k, s in jobs:
+            tiles, whole = self._tile_jobs(images[k], s, MAX_PROBE_TILES)
+            groups.append(tiles)
+            meta.append((k, s, whole))
+        for (k, s, whole), d in zip(meta, self._detect_tile_groups(groups, batch_size)):
+            e = d["ellipses"]
+            diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
+            probes[k].append(Probe(s, whole, diam, d["scores"]))
+            merged[(k, s)] = d
+
     def _predict_native(self, images: list[np.ndarray], batch_size: int,
                         scale: float | None) -> list[tuple[dict, float]]:
         fruit_px = float(self.config.fruit_px)
@@ -225,18 +240,11 @@ class EllipseDetector:
             pending = list(range(len(images)))
             merged: dict[tuple[int, float], dict] = {}
             for upscale in (False, True):
-                groups, meta = [], []
-                for k in pending:
-                    h, w = images[k].shape[:2]
-                    for s in probe_scales(w, h, upscale):
-                        jobs, whole = self._tile_jobs(images[k], s, MAX_PROBE_TILES)
-                        groups.append(jobs)
-                        meta.append((k, s, whole))
-                for (k, s, whole), d in zip(meta, self._detect_tile_groups(groups, batch_size)):
-                    e = d["ellipses"]
-                    diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
-                    probes[k].append(Probe(s, whole, diam, d["scores"]))
-                    merged[(k, s)] = d
+                ladders = {k: probe_scales(images[k].shape[1], images[k].shape[0], upscale) for k in pending}
+                self._run_probes(images, [(k, ladders[k][0]) for k in pending], batch_size, probes, merged)
+                # the rest of the ladder only where the first probe is not already the answer
+                rest = [k for k in pending if len(ladders[k]) > 1 and not probe_settles(probes[k][0], fruit_px)]
+                self._run_probes(images, [(k, s) for k in rest for s in ladders[k][1:]], batch_size, probes, merged)
                 for k in pending:
                     scales[k], reuse = choose_working_scale(probes[k], fruit_px)
                     final[k] = None if reuse is None else merged[(k, reuse.scale)]

@@ -12,7 +12,10 @@ working scale brings the median native size of its votes to ``fruit_px`` (:func:
 A working scale close to the winning probe's (``SNAP_DOWN`` / ``SNAP_UP``) is snapped to it, so a
 probe that covered the whole image is reused as the final pass.
 
-With no confident detection at any probe, the image is taken at native scale.
+The smaller probes run only where the native probe is not already the answer
+(:func:`probe_settles`: it covered the image and its votes snap to it), which saves their passes on
+the common photo whose fruit are near ``fruit_px``. With no confident detection at any probe, the
+image is taken at native scale.
 """
 from __future__ import annotations
 
@@ -68,6 +71,19 @@ def probe_scales(width: int, height: int, upscale: bool = False) -> list[float]:
     while long_side * scales[-1] / LADDER >= MIN_PROBE_SIDE:
         scales.append(scales[-1] / LADDER)
     return scales
+
+
+def probe_settles(probe: Probe, fruit_px: float) -> bool:
+    """The first probe of the ladder is already the answer: it covered the whole image, its confident
+    detections vote, and the working scale they give snaps to the probe's own (see
+    :func:`choose_working_scale`). The smaller probes are then not run: at 1/3 of this scale the
+    median object that voted here (25-46 px when the scale snaps) falls below the band, so a smaller
+    probe could only win on other, about 3x larger objects in the same image, and the choice keeps one
+    scale per image anyway."""
+    if not probe.whole_image or probe.support(fruit_px) <= 0:
+        return False
+    scale, reuse = choose_working_scale([probe], fruit_px)
+    return reuse is probe
 
 
 def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, Probe | None]:

@@ -159,6 +159,28 @@ def test_automatic_scale_finds_the_disc_size():
     assert fixed["scale"] == pytest.approx(0.5)
 
 
+
+def test_smaller_probes_run_only_when_the_native_probe_is_not_the_answer(monkeypatch):
+    calls = []
+    run = EllipseDetector._run_probes
+
+    def spy(self, images, jobs, *args):
+        calls.append([s for _, s in jobs])
+        return run(self, images, jobs, *args)
+
+    monkeypatch.setattr(EllipseDetector, "_run_probes", spy)
+    det = blob_detector(tile=512, overlap=128, fruit_px=32.0)
+    # discs 34 px across: the native probe covers the image and is the answer; no 1/3 probe
+    small = det.predict([disc_image(400, 300, [(100, 100, 17), (250, 150, 17), (330, 240, 17)])])[0]
+    assert small["scale"] == 1.0 and len(small["scores"]) == 3
+    assert [c for c in calls if c] == [[1.0]]
+    # discs 120 px across: the native probe sees them too large, so the 1/3 probe runs and wins
+    calls.clear()
+    big = det.predict([disc_image(400, 300, [(100, 100, 60), (280, 180, 60)])])[0]
+    assert [c for c in calls if c] == [[1.0], [pytest.approx(1 / 3)]]
+    assert big["scale"] == pytest.approx(1 / 3, rel=0.25) and len(big["scores"]) == 2
+
+
 # ----------------------------------------------------------------------------- loss masks
 
 

@@ -82,8 +82,7 @@ def probe_settles(probe: Probe, fruit_px: float) -> bool:
     scale per image anyway."""
     if not probe.whole_image or probe.support(fruit_px) <= 0:
         return False
-    scale, reuse = choose_working_scale([probe], fruit_px)
-    return reuse is probe
+    return choose_working_scale([probe], fruit_px)[1] is probe
 
 
 def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, Probe | None]:

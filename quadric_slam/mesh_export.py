@@ -55,7 +55,7 @@ def unit_icosphere(subdivisions: int = ICOSPHERE_SUBDIVISIONS) -> tuple[np.ndarr
         unique, inverse = np.unique(edges, axis=0, return_inverse=True)
         mid = v[unique].mean(axis=1)
         mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-        m = (len(v) + inverse.reshape(-1, 3))  # midpoint ids of ab, bc, ca per face
+        m = len(v) + inverse.reshape(-1, 3)  # midpoint ids of ab, bc, ca per face
         a, b, c = f.T
         ab, bc, ca = m.T
         f = np.concatenate([np.stack([a, ab, ca], 1), np.stack([b, bc, ab], 1),

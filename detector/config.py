@@ -86,6 +86,10 @@ class ModelConfig:
     # about ``fruit_px`` across and tiles large images (``tile_size`` with ``tile_overlap``).
     image_size: int = 128
     fruit_px: float = 40.0  # object diameter (px, at the model input) the native-scale model is trained for
+    # The diameter (px, at the model input) that inference brings objects to: the automatic scale
+    # choice and ``--fruit-px`` scale the image so the objects are this many px across. None: fruit_px.
+    # A calibration of a trained model, chosen on validation images (scripts/sweep_target_fruit_px.py).
+    target_fruit_px: float | None = None
     tile_size: int = 512  # native scale: images larger than this (either side, after scaling) are tiled
     tile_overlap: int = 160  # px of overlap between tiles: more than the largest object the scale choice allows
     # RPN (trained on visible boxes)

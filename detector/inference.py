@@ -100,6 +100,13 @@ class EllipseDetector:
     def native_scale(self) -> bool:
         return int(self.config.image_size) <= 0
 
+    @property
+    def target_fruit_px(self) -> float:
+        """The object diameter (px, at the model input) inference brings objects to: the config's
+        ``target_fruit_px``, or its ``fruit_px`` where that is unset."""
+        t = self.config.target_fruit_px
+        return float(self.config.fruit_px if t is None else t)
+
     @torch.no_grad()
     def predict(self, images: list[np.ndarray], batch_size: int = 8, score_thresh: float | None = None,
                 scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
@@ -113,7 +120,7 @@ class EllipseDetector:
 
         Native-scale models only: ``scale`` fixes the working scale (input px -> model px);
         ``fruit_px`` gives the objects' typical diameter in input pixels instead (scale =
-        ``config.fruit_px / fruit_px``); neither: chosen automatically per image.
+        :attr:`target_fruit_px` ``/ fruit_px``); neither: chosen automatically per image.
         """
         if isinstance(images, np.ndarray) and images.ndim == 3:
             images = [images]
@@ -123,7 +130,7 @@ class EllipseDetector:
             raw = self._predict_resized(images, batch_size)
         else:
             if fruit_px is not None:
-                scale = float(self.config.fruit_px) / float(fruit_px)
+                scale = self.target_fruit_px / float(fruit_px)
             raw = self._predict_native(images, batch_size, scale)
         out = []
         for d, s in raw:
@@ -232,7 +239,7 @@ class EllipseDetector:
 
     def _predict_native(self, images: list[np.ndarray], batch_size: int,
                         scale: float | None) -> list[tuple[dict, float]]:
-        fruit_px = float(self.config.fruit_px)
+        fruit_px, target = float(self.config.fruit_px), self.target_fruit_px
         scales: list[float] = [float(scale)] * len(images) if scale is not None else [1.0] * len(images)
         final: list[dict | None] = [None] * len(images)
         if scale is None:
@@ -243,10 +250,10 @@ class EllipseDetector:
                 ladders = {k: probe_scales(images[k].shape[1], images[k].shape[0], upscale) for k in pending}
                 self._run_probes(images, [(k, ladders[k][0]) for k in pending], batch_size, probes, merged)
                 # the rest of the ladder only where the first probe is not already the answer
-                rest = [k for k in pending if len(ladders[k]) > 1 and not probe_settles(probes[k][0], fruit_px)]
+                rest = [k for k in pending if len(ladders[k]) > 1 and not probe_settles(probes[k][0], fruit_px, target)]
                 self._run_probes(images, [(k, s) for k in rest for s in ladders[k][1:]], batch_size, probes, merged)
                 for k in pending:
-                    scales[k], reuse = choose_working_scale(probes[k], fruit_px)
+                    scales[k], reuse = choose_working_scale(probes[k], fruit_px, target)
                     final[k] = None if reuse is None else merged[(k, reuse.scale)]
                 # second round (3x) only for images where nothing was found
                 pending = [k for k in pending if all(p.support(fruit_px) <= 0 for p in probes[k])]

@@ -9,6 +9,9 @@ inside the band the model was trained on votes for the objects' native size. The
 largest support wins (the sum of its votes' scores, each weighted by how close its size is to
 ``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the
 working scale brings the median native size of its votes to ``fruit_px`` (:func:`choose_working_scale`).
+The target size is the model's ``target_fruit_px`` where it is set (a calibration: the size at
+which the trained model detects best, which need not be the training crops' ``fruit_px``); the
+vote band and weights stay relative to ``fruit_px``, the size the model was trained on.
 A working scale close to the winning probe's (``SNAP_DOWN`` / ``SNAP_UP``) is snapped to it, so a
 probe that covered the whole image is reused as the final pass.
 
@@ -73,7 +76,7 @@ def probe_scales(width: int, height: int, upscale: bool = False) -> list[float]:
     return scales
 
 
-def probe_settles(probe: Probe, fruit_px: float) -> bool:
+def probe_settles(probe: Probe, fruit_px: float, target_px: float | None = None) -> bool:
     """The first probe of the ladder is already the answer: it covered the whole image, its confident
     detections vote, and the working scale they give snaps to the probe's own (see
     :func:`choose_working_scale`). The smaller probes are then not run: at 1/3 of this scale the
@@ -82,11 +85,13 @@ def probe_settles(probe: Probe, fruit_px: float) -> bool:
     scale per image anyway."""
     if not probe.whole_image or probe.support(fruit_px) <= 0:
         return False
-    return choose_working_scale([probe], fruit_px)[1] is probe
+    return choose_working_scale([probe], fruit_px, target_px)[1] is probe
 
 
-def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, Probe | None]:
-    """``(working scale, the probe to reuse as the final pass or None)`` from the probes.
+def choose_working_scale(probes: list[Probe], fruit_px: float,
+                         target_px: float | None = None) -> tuple[float, Probe | None]:
+    """``(working scale, the probe to reuse as the final pass or None)`` from the probes: the scale
+    that brings the winning probe's median voting object to ``target_px`` (None: ``fruit_px``).
 
     No vote anywhere: ``(1.0, the native probe if it covered the whole image)``.
     """
@@ -95,7 +100,8 @@ def choose_working_scale(probes: list[Probe], fruit_px: float) -> tuple[float, P
         native = next((p for p in probes if p.scale == 1.0 and p.whole_image), None)
         return 1.0, native
     median = float(np.median(np.asarray(best.diameters, float)[best.votes(fruit_px)]))
-    scale = float(np.clip(fruit_px / median, MIN_SCALE, MAX_SCALE))
+    target = float(fruit_px if target_px is None else target_px)
+    scale = float(np.clip(target / median, MIN_SCALE, MAX_SCALE))
     if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP:
         return best.scale, best if best.whole_image else None
     return scale, None

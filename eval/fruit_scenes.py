@@ -54,7 +54,8 @@ Parameter choices (the paper's SOF set was rendered in Unreal Engine; these are 
   of the half-width at the scene's base distance d0 ~ U(max(0.3, R_occluders +
   0.05), 1.5) m; each view at d0 x U(0.85, 1.15) clipped to [0.3, 1.5] m,
   elevation -30..30 deg, azimuths over an arc of 60-200 deg (2D sets) or evenly
-  over 120 deg with +-8 deg jitter (3D sets), looking at the cluster centre
+  over 120 deg with +-8 deg jitter (3D sets; ``--arc-3d A``: over A deg, jitter +-A/15,
+  elevation +-min(30, A/4): 40 gives a narrow baseline), looking at the cluster centre
   (jitter 0.1 R), roll +-10 deg. The 3-view set's cameras are a subset (first,
   middle, last) of the 10-view set's.
 - **Light** (default look): one sun direction per scene (elevation 20-80 deg), ambient 0.30-0.45,
@@ -294,6 +295,9 @@ def sample_cluster(rng: np.random.Generator, n_min: int = 6, n_max: int = 20,
                         rng.uniform(0.6, 0.85), fruit_colors, pattern, leaf_colors, capsule_colors)
 
 
+ARC_3D_DEG = 120.0  # azimuth arc of the 3D sets' views (the wide sets)
+
+
 def intrinsics(focal: float, size: int = IMAGE_SIZE) -> np.ndarray:
     """K with square pixels and the principal point at the image centre ``(size - 1) / 2``."""
     c = (size - 1) / 2.0
@@ -302,11 +306,12 @@ def intrinsics(focal: float, size: int = IMAGE_SIZE) -> np.ndarray:
 
 def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int,
                    arc_deg: tuple[float, float] | None = None,
-                   image_size: int = IMAGE_SIZE) -> tuple[np.ndarray, list[np.ndarray]]:
+                   image_size: int = IMAGE_SIZE, elevation_deg: float = 30.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """``K`` (3x3) and ``n_views`` camera_to_world poses around the cluster (see the module docstring).
 
     ``arc_deg=None``: azimuths sorted-uniform over a random arc of 60-200 deg; else
-    evenly spaced over ``arc_deg[0]`` deg with ``+-arc_deg[1]`` deg jitter.
+    evenly spaced over ``arc_deg[0]`` deg with ``+-arc_deg[1]`` deg jitter. Each view's elevation is
+    drawn in ``+-elevation_deg``.
     ``image_size``: K is for ``image_size`` x ``image_size`` images; the focal length
     is the 128-px one times ``image_size / 128`` and the random draws do not depend
     on it, so every size sees the same scene through the same cameras.
@@ -323,7 +328,7 @@ def sample_cameras(rng: np.random.Generator, cluster: FruitCluster, n_views: int
         az = az0 + np.deg2rad(arc_deg[0]) * steps + np.deg2rad(rng.uniform(-arc_deg[1], arc_deg[1], n_views))
     poses = []
     for a in az:
-        el = np.deg2rad(rng.uniform(-30, 30))
+        el = np.deg2rad(rng.uniform(-elevation_deg, elevation_deg))
         d = float(np.clip(d0 * rng.uniform(0.85, 1.15), d_min, 1.5))
         eye = d * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
         target = rng.normal(0.0, 0.1 * cluster.radius, 3)
@@ -430,12 +435,13 @@ class RenderOptions:
 
 
 def _scene(seed: int, split: str, index: int, n_min: int, n_max: int, n_views: int, opts: RenderOptions,
-           primary: str | None = None,
-           arc_deg: tuple[float, float] | None = None) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+           primary: str | None = None, arc_deg: tuple[float, float] | None = None,
+           elevation_deg: float = 30.0) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
     """Cluster, K and poses of one scene; the geometry does not depend on ``opts`` (DR only adds leaves)."""
     rng = _scene_rng(seed, split, index, 0)
     cluster = sample_cluster(rng, n_min, n_max, primary=primary)
-    K, poses = sample_cameras(rng, cluster, n_views, arc_deg=arc_deg, image_size=opts.image_size)
+    K, poses = sample_cameras(rng, cluster, n_views, arc_deg=arc_deg, image_size=opts.image_size,
+                              elevation_deg=elevation_deg)
     if opts.domain_randomize:
         cluster = dr.randomize_cluster(cluster, poses, _scene_rng(seed, split, index, DR_PART), opts.real_root)
     return cluster, K, poses
@@ -500,10 +506,21 @@ def _look_suffix(opts: RenderOptions) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- 3D sets
-def _setting_scene(seed: int, index: int, n_views: int,
-                   opts: RenderOptions = RenderOptions()) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
-    """Cluster, K and ``n_views`` poses of 3D setting ``index`` (primary kind cycles through KINDS)."""
-    return _scene(seed, "3d", index, 8, 20, n_views, opts, primary=KINDS[index % len(KINDS)], arc_deg=(120.0, 8.0))
+def setting_view_spread(arc_deg: float = ARC_3D_DEG) -> tuple[tuple[float, float], float]:
+    """``((arc, azimuth jitter), elevation range)`` in degrees of the 3D sets' cameras for an azimuth arc
+    of ``arc_deg``: jitter ``arc/15`` and elevation ``+-min(30, arc/4)``; the default 120 deg gives the
+    wide sets (+-8 deg, +-30 deg), 30-45 deg the narrow baseline of a camera moving along a row (views
+    within about 30-50 deg of each other)."""
+    return (float(arc_deg), float(arc_deg) / 15.0), min(30.0, float(arc_deg) / 4.0)
+
+
+def _setting_scene(seed: int, index: int, n_views: int, opts: RenderOptions = RenderOptions(),
+                   arc_deg: float = ARC_3D_DEG) -> tuple[FruitCluster, np.ndarray, list[np.ndarray]]:
+    """Cluster, K and ``n_views`` poses of 3D setting ``index`` (primary kind cycles through KINDS), the views
+    over an azimuth arc of ``arc_deg`` (:func:`setting_view_spread`)."""
+    arc, elevation = setting_view_spread(arc_deg)
+    return _scene(seed, "3d", index, 8, 20, n_views, opts, primary=KINDS[index % len(KINDS)], arc_deg=arc,
+                  elevation_deg=elevation)
 
 
 def _render_3d_setting(task: tuple) -> dict:
@@ -513,10 +530,10 @@ def _render_3d_setting(task: tuple) -> dict:
     ``folder/setting_XX``, or straight into ``out_root/folder`` when ``flat``) to a view count.
     The cameras of every count are picked evenly (first to last) from the largest count's.
     """
-    out_root, seed, index, view_counts, flat, opts = task
+    out_root, seed, index, view_counts, flat, opts, arc_deg = task
     size = opts.image_size
     n_max = max(view_counts.values())
-    cluster, K, poses = _setting_scene(seed, index, n_max, opts)
+    cluster, K, poses = _setting_scene(seed, index, n_max, opts, arc_deg)
     gt = gt_dict(cluster.prims.centers, cluster.prims.radii, cluster.prims.rotations, cluster.kinds)
     rendered: dict[int, tuple] = {}
     result = {}
@@ -544,16 +561,18 @@ def write_example_scene(out_dir: str | Path, seed: int, index: int = 0, n_views:
                         opts: RenderOptions = RenderOptions()) -> None:
     """One scene folder (``view_000.png``..., ``poses.json``, ``gt.json``) of 3D setting ``index`` in ``out_dir``."""
     out_dir = Path(out_dir)
-    _render_3d_setting((str(out_dir.parent), seed, index, {out_dir.name: n_views}, True, opts))
+    _render_3d_setting((str(out_dir.parent), seed, index, {out_dir.name: n_views}, True, opts, ARC_3D_DEG))
 
 
 def generate_3d_sets(out_dir: str | Path, n_settings: int, view_counts: dict[str, int], seed: int, workers: int = 1,
-                     opts: RenderOptions = RenderOptions()) -> None:
-    """Render the multi-view 3D test sets: ``view_counts`` maps a folder name to its views per setting."""
+                     opts: RenderOptions = RenderOptions(), arc_deg: float = ARC_3D_DEG) -> None:
+    """Render the multi-view 3D test sets: ``view_counts`` maps a folder name to its views per setting;
+    ``arc_deg``: the views' azimuth arc (:func:`setting_view_spread`)."""
     out_dir = Path(out_dir)
     size = opts.image_size
-    tasks = [(str(out_dir), seed, i, view_counts, False, opts) for i in range(n_settings)]
-    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}{_look_suffix(opts)}")
+    tasks = [(str(out_dir), seed, i, view_counts, False, opts, arc_deg) for i in range(n_settings)]
+    arc_note = "" if arc_deg == ARC_3D_DEG else f", views over a {arc_deg:g} deg arc"
+    cocos = {folder: CocoBuilder(f"fruit 3D settings, {n} views, seed {seed}{_look_suffix(opts)}{arc_note}")
              for folder, n in view_counts.items()}
     for result in _pool_map(_render_3d_setting, tasks, workers, "fruit 3D"):
         for folder, records in result.items():
@@ -575,6 +594,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes-3d", type=int, default=24, help="3D settings (clusters; 0: skip the 3D sets)")
     p.add_argument("--views-3d", type=int, default=3, help="views per setting in DIR/scenes3d_<N>view (0: skip)")
     p.add_argument("--views-3d-10", type=int, default=10, help="views per setting of the second 3D set (0: skip)")
+    p.add_argument("--arc-3d", type=float, default=ARC_3D_DEG,
+                   help=f"azimuth arc (deg) of the 3D sets' views (default {ARC_3D_DEG:g}); 30-45 gives the narrow "
+                        "baseline of a camera moving along a row (elevation +-arc/4, at most +-30)")
     p.add_argument("--only-3d", action="store_true",
                    help="write only the 3D sets (same as --train-images 0 --test-images 0 --val-images 0)")
     p.add_argument("--image-size", type=int, default=IMAGE_SIZE,
@@ -597,6 +619,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name.replace('_', '-')} must be >= 0")
     if args.views_per_scene < 1 or args.workers < 1:
         p.error("--views-per-scene and --workers must be >= 1")
+    if not 5.0 <= args.arc_3d <= 360.0:
+        p.error("--arc-3d must be within 5-360 deg")
     if args.image_size < 16:
         p.error("--image-size must be >= 16")
     opts = RenderOptions(args.image_size, args.domain_randomize, args.real_root)
@@ -615,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
         generate_2d_split(out / "val", "val", args.val_images, args.seed, args.views_per_scene, args.workers, opts)
     view_counts = {f"scenes3d_{n}view": n for n in (args.views_3d, args.views_3d_10) if n > 0}
     if args.scenes_3d and view_counts:
-        generate_3d_sets(out, args.scenes_3d, view_counts, args.seed, args.workers, opts)
+        generate_3d_sets(out, args.scenes_3d, view_counts, args.seed, args.workers, opts, args.arc_3d)
     return 0
 
 

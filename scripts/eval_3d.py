@@ -100,17 +100,26 @@ class DetectionCache:
     detection above the model's own threshold, so one cache serves any ``score_thresh``); ``get``
     returns those scoring at least ``score_thresh``."""
 
-    def __init__(self, folder: Path, score_thresh: float = DEFAULT_SCORE_THRESH):
+    def __init__(self, folder: Path, score_thresh: float = DEFAULT_SCORE_THRESH, scale: float | None = None,
+                 fruit_px: float | None = None):
         self.folder = folder
         self.score_thresh = float(score_thresh)
+        self.scale = scale
+        self.fruit_px = fruit_px
         self._detectors: dict[str, object] = {}
         self._tags: dict[str, str] = {}
 
     def get(self, weights: str, setting: Path, cameras, images_of) -> dict[str, list[Detection]]:
-        tag = self._tags.setdefault(weights, sha256_prefix(weights))
+        # the weights and their config: a calibration (score shift, target size) changes the detections
+        config = Path(weights).with_suffix(".json")
+        tag = self._tags.setdefault(weights, sha256_prefix(weights) + (
+            f"_{sha256_prefix(config, 8)}" if config.is_file() else ""))
         # the scene set's full path, not its folder name: two sets may both be called scenes3d_3view
         set_tag = hashlib.sha256(str(setting.parent.resolve()).encode()).hexdigest()[:12]
-        path = self.folder / tag / f"{setting.parent.name}_{set_tag}" / f"{setting.name}.json"
+        # a fixed working scale or fruit size gets its own cache (default: the automatic choice)
+        scale_tag = ("" if self.scale is None else f"_scale{self.scale:g}") + (
+            "" if self.fruit_px is None else f"_fruitpx{self.fruit_px:g}")
+        path = self.folder / f"{tag}{scale_tag}" / f"{setting.parent.name}_{set_tag}" / f"{setting.name}.json"
         if not path.is_file():
             if tag not in self._detectors:
                 from detector.inference import EllipseDetector
@@ -118,7 +127,8 @@ class DetectionCache:
                 self._detectors[tag] = EllipseDetector.load(weights)
             det = self._detectors[tag]
             images = images_of()
-            out = detect_images(det, {name: images[name] for name in cameras}, score_thresh=None)
+            out = detect_images(det, {name: images[name] for name in cameras}, scale=self.scale,
+                                fruit_px=self.fruit_px, score_thresh=None)
             path.parent.mkdir(parents=True, exist_ok=True)
             save_detections(path, out)
         dets = load_detections(path)
@@ -267,6 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--score-thresh", type=float, default=DEFAULT_SCORE_THRESH,
                    help=f"fuse detections scoring at least this (default {DEFAULT_SCORE_THRESH}, as localize)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--scale", type=float,
+                      help="fixed working scale of the detector (model px per image px); default automatic")
+    size.add_argument("--fruit-px", type=float, help="the fruit's typical diameter in image px (sets the scale)")
     return p
 
 
@@ -285,7 +299,12 @@ def main(argv: list[str] | None = None) -> int:
         rows_spec.append(("Mask R-CNN+, 3 views", "scenes", "baseline", False))
     tmp = None
     cache_dir = Path(args.cache_dir) if args.cache_dir else Path(tmp := tempfile.mkdtemp(prefix="eval3d_dets_"))
-    cache = DetectionCache(cache_dir, args.score_thresh)
+    for name in ("scale", "fruit_px"):
+        value = getattr(args, name)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            print(f"error: --{name.replace('_', '-')} must be a positive number, got {value}", file=sys.stderr)
+            return 2
+    cache = DetectionCache(cache_dir, args.score_thresh, args.scale, args.fruit_px)
     weights_of = {"ellipse_rcnn": args.weights, "baseline": args.baseline_weights, "gt": None}
     try:
         sets = {key: Path(getattr(args, key)) for key in ("scenes", "scenes10") if getattr(args, key)}
@@ -312,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
-    doc = {"command": command_line(), "score_thresh": args.score_thresh,
+    doc = {"command": command_line(), "score_thresh": args.score_thresh, "scale": args.scale,
+           "fruit_px": args.fruit_px,
            "weights_sha256": {w: sha256_prefix(w) for w in (args.weights, args.baseline_weights) if w},
            "n_settings": len(settings["scenes"]),
            "paper": {k: dict(zip(("rotation_error_deg", "position_error_cm", "size_error_percent"), v))

@@ -159,6 +159,25 @@ def test_automatic_scale_finds_the_disc_size():
     assert fixed["scale"] == pytest.approx(0.5)
 
 
+def test_target_fruit_px_sets_the_working_size_but_not_the_vote_band():
+    # discs 100 px across; trained on 32 px objects, calibrated to see them at 48 px
+    img = disc_image(500, 400, [(120, 120, 50), (300, 200, 50), (380, 320, 50)])
+    det = blob_detector(tile=640, overlap=128, fruit_px=32.0)
+    det.config.target_fruit_px = 48.0
+    assert det.target_fruit_px == 48.0
+    out = det.predict([img])[0]
+    assert out["scale"] == pytest.approx(0.48, rel=0.05)
+    assert len(out["scores"]) == 3 and np.allclose(out["ellipses"][:, 2], 50.0, atol=2.0)
+    # --fruit-px: the given diameter is brought to the target
+    assert det.predict([img], fruit_px=96.0)[0]["scale"] == pytest.approx(0.5)
+    # the choice itself: the median vote goes to the target; votes are still judged against fruit_px
+    probe = Probe(1 / 3, True, np.array([100.0, 96.0, 104.0]), np.full(3, 0.9))
+    assert choose_working_scale([probe], 32.0, 48.0)[0] == pytest.approx(0.48)
+    assert choose_working_scale([probe], 32.0)[0] == pytest.approx(1 / 3)  # snaps to the probe
+    too_big = Probe(1.0, True, np.array([100.0]), np.array([0.9]))  # 100 px at the probe: outside 2 x 32
+    assert too_big.support(32.0) == 0.0
+
+
 
 def test_smaller_probes_run_only_when_the_native_probe_is_not_the_answer(monkeypatch):
     calls = []

@@ -271,3 +271,18 @@ def test_image_size_in_the_files_and_only_3d(tmp_path):
             == (tmp_path / "a/scenes3d_2view/setting_00/gt.json").read_bytes())
     assert ((tmp_path / "c/scenes3d_2view/setting_00/view_001.png").read_bytes()
             == (tmp_path / "a/scenes3d_2view/setting_00/view_001.png").read_bytes())
+
+
+@pytest.mark.parametrize("arc", [40.0, 120.0])
+def test_setting_views_spread_over_the_arc(arc):
+    # the narrow-baseline 3D sets (--arc-3d 40): every pair of views within about 50 deg of each other
+    # as seen from the cluster; the wide default spreads them over about 120 deg of azimuth
+    widest = []
+    for index in range(6):
+        _, _, poses = fs._setting_scene(3, index, 10, fs.RenderOptions(), arc)
+        d = np.stack([c2w[:3, 3] / np.linalg.norm(c2w[:3, 3]) for c2w in poses])
+        widest.append(np.degrees(np.arccos(np.clip(d @ d.T, -1, 1))).max())
+    if arc == 40.0:
+        assert 30 < min(widest) and max(widest) < 55
+    else:
+        assert min(widest) > 100

@@ -93,7 +93,8 @@ def markdown(doc: dict) -> str:
     for name in doc["scenes"]:
         lines += [f"## 3D, 3 views, sigma-weighted: `{name}`", "",
                   "| target (px) | found (seen in all views) | recall | false objects | assoc. precision | "
-                  "position (cm) | size (%) | long axis, elongated (deg) |", "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "position (cm) | size (%) | long axis, elongated (deg) |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for t, r in zip(doc["targets"], doc["scenes"][name]):
             lines.append(f"| {t:g} | {100 * r['found_all_views']:.1f} % | {100 * r['recall']:.1f} % | "
                          f"{r['false_objects']} | {r['association_precision']:.3f} | {r['position_cm']:.2f} | "
@@ -146,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"target_fruit_px = {args.write:g} -> {config}")
             return 0
         if not args.targets or not args.out:
-            raise InputError("command line", None, "--targets/--out", "a sweep needs --targets and --out (or --write alone)")
+            raise InputError("command line", None, "--targets/--out",
+                             "a sweep needs --targets and --out (or --write alone)")
         for s in args.scenes:
             if not (Path(s) / "annotations.json").is_file():
                 raise InputError(s, None, None, "not a scene set (no annotations.json)")

@@ -477,7 +477,8 @@ def _bounded_query(tree: cKDTree, points: np.ndarray, s_pred: np.ndarray, kk: in
     cuts = np.flatnonzero(np.diff(octave[order])) + 1
     for group in np.split(order, cuts):
         bound = float(np.max(s_pred[group]) * config.max_match_cost * 1.01 + config.pixel_tolerance + 1e-9)
-        d, i = tree.query(points[group], k=kk, distance_upper_bound=bound)
+        # workers=-1: the queries of a large group run on every core (the only threaded step of the association)
+        d, i = tree.query(points[group], k=kk, distance_upper_bound=bound, workers=-1 if len(group) > 2048 else 1)
         dist[group], idx[group] = d.reshape(len(group), kk), i.reshape(len(group), kk)
     return dist, idx
 

@@ -172,14 +172,23 @@ def _object_observations(obs: list[EllipseObservation], arrays: _CameraArrays,
     return ObjectObservations(w2c, k_mat, measurement_vectors(np.stack([o.ellipse for o in obs])), sigmas)
 
 
-def _reprojection_rms(pose: np.ndarray, log_radii: np.ndarray, obs: list[EllipseObservation],
-                      arrays: _CameraArrays) -> float:
-    """``sqrt(mean |r|^2)`` (pixels) of the unwhitened residuals; inf if a detection no longer projects."""
-    proj = project_views(pose, log_radii, *arrays.stack(obs))
-    if not proj.valid.all():  # a detection the refined ellipsoid no longer projects into
-        return math.inf
-    r = proj.values - measurement_vectors(np.stack([o.ellipse for o in obs]))
-    return math.sqrt(float(np.mean(np.sum(r * r, axis=1))))
+def _reprojection_rms(poses: list[np.ndarray], log_radii: list[np.ndarray],
+                      observations: list[list[EllipseObservation]], arrays: _CameraArrays) -> list[float]:
+    """Per object ``sqrt(mean |r|^2)`` (pixels) of the unwhitened residuals of its detections, all objects in
+    one vectorised projection; inf where a detection no longer projects, nan for an object without any."""
+    counts = np.array([len(o) for o in observations], np.int64)
+    flat = [ob for obs in observations for ob in obs]
+    if not flat:
+        return [math.nan] * len(observations)
+    owner = np.repeat(np.arange(len(observations)), counts)
+    proj = project_views(np.stack(poses)[owner], np.stack(log_radii)[owner], *arrays.stack(flat))
+    r = proj.values - measurement_vectors(np.stack([o.ellipse for o in flat]))
+    squared = np.where(proj.valid, np.sum(r * r, axis=1), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.bincount(owner, squared, minlength=len(observations)) / counts)
+    # a detection the refined ellipsoid no longer projects into
+    rms[np.bincount(owner, ~proj.valid, minlength=len(observations)) > 0] = math.inf
+    return [float(x) for x in rms]
 
 
 def _object_factors(active: list[int], observations: list[list[EllipseObservation]], arrays: _CameraArrays,
@@ -307,12 +316,16 @@ def refine_ellipsoids(
     ellipsoids = list(initial)
     rms = [math.nan] * len(initial)
     poses: dict[int, np.ndarray] = {}
+    log_radii: dict[int, np.ndarray] = {}
     for i in active:
         pose = result.atPose3(_pose_key(i)).matrix()
-        log_r = result.atVector(_radii_key(i))
+        log_radii[i] = result.atVector(_radii_key(i))
         poses[i] = pose
-        ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_r), pose[:3, :3].copy())
-        rms[i] = _reprojection_rms(pose, log_r, observations[i], refined_arrays)
+        ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_radii[i]), pose[:3, :3].copy())
+    if active:
+        for i, value in zip(active, _reprojection_rms([poses[i] for i in active], [log_radii[i] for i in active],
+                                                      [observations[i] for i in active], refined_arrays)):
+            rms[i] = value
 
     covariances: list[np.ndarray | None] = [None] * len(initial)
     if compute_covariance:

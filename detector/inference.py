@@ -211,47 +211,60 @@ class EllipseDetector:
                 results[j] = d
         return results
 
-    def _detect_tile_groups(self, groups: list[list], batch_size: int) -> list[dict]:
+    def _detect_tile_groups(self, groups: list[list], batch_size: int,
+                            known: list[dict] | None = None) -> tuple[list[dict], list[dict]]:
         """Run every group's tiles (all groups batched together) and merge each group's detections
-        into one per object (:func:`detector.tiling.merge_detections`); one dict per group."""
-        results = self._run_jobs([job for g in groups for job in g], batch_size)
-        merged, start = [], 0
-        for g in groups:
-            part = results[start:start + len(g)]
-            start += len(g)
+        into one per object (:func:`detector.tiling.merge_detections`). Returns one dict per group,
+        and per group its tiles' own detections keyed by tile ``(x0, y0, x1, y1)``. ``known[g]``:
+        detections of group ``g``'s tiles already run at the same scale (a probe's), used as they are."""
+        known = known or [{} for _ in groups]
+        todo = [[job for job in g if job[2] not in kn] for g, kn in zip(groups, known)]
+        results = self._run_jobs([job for g in todo for job in g], batch_size)
+        merged, per_tile, start = [], [], 0
+        for g, t, kn in zip(groups, todo, known):
+            fresh = dict(zip([job[2] for job in t], results[start:start + len(t)]))
+            start += len(t)
+            part = [kn[job[2]] if job[2] in kn else fresh[job[2]] for job in g]
             merged.append(merge_detections(part, [r["cut"] for r in part]))
-        return merged
+            per_tile.append({job[2]: r for job, r in zip(g, part)})
+        return merged, per_tile
 
     def _run_probes(self, images: list[np.ndarray], jobs: list[tuple[int, float]], batch_size: int,
-                    probes: list[list[Probe]], merged: dict[tuple[int, float], dict]) -> None:
+                    probes: list[list[Probe]], merged: dict[tuple[int, float], dict],
+                    tiles_run: dict[tuple[int, float], dict]) -> None:
         """Probe passes ``(image index, scale)``, batched together; appends each :class:`Probe` to
-        ``probes[k]`` and keeps its detections in ``merged[(k, scale)]``."""
+        ``probes[k]``, keeps its detections in ``merged[(k, scale)]`` and its tiles' own in
+        ``tiles_run[(k, scale)]`` (a final pass at the same scale runs only the other tiles)."""
         groups, meta = [], []
         for k, s in jobs:
             tiles, whole = self._tile_jobs(images[k], s, MAX_PROBE_TILES)
             groups.append(tiles)
             meta.append((k, s, whole))
-        for (k, s, whole), d in zip(meta, self._detect_tile_groups(groups, batch_size)):
+        for (k, s, whole), d, per_tile in zip(meta, *self._detect_tile_groups(groups, batch_size)):
             e = d["ellipses"]
             diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
             probes[k].append(Probe(s, whole, diam, d["scores"]))
             merged[(k, s)] = d
+            tiles_run[(k, s)] = per_tile
 
     def _predict_native(self, images: list[np.ndarray], batch_size: int,
                         scale: float | None) -> list[tuple[dict, float]]:
         fruit_px, target = float(self.config.fruit_px), self.target_fruit_px
         scales: list[float] = [float(scale)] * len(images) if scale is not None else [1.0] * len(images)
         final: list[dict | None] = [None] * len(images)
+        tiles_run: dict[tuple[int, float], dict] = {}  # (image, scale) -> the probe's tiles' detections
         if scale is None:
             probes: list[list[Probe]] = [[] for _ in images]
             pending = list(range(len(images)))
             merged: dict[tuple[int, float], dict] = {}
             for upscale in (False, True):
                 ladders = {k: probe_scales(images[k].shape[1], images[k].shape[0], upscale) for k in pending}
-                self._run_probes(images, [(k, ladders[k][0]) for k in pending], batch_size, probes, merged)
+                self._run_probes(images, [(k, ladders[k][0]) for k in pending], batch_size, probes, merged,
+                                 tiles_run)
                 # the rest of the ladder only where the first probe is not already the answer
                 rest = [k for k in pending if len(ladders[k]) > 1 and not probe_settles(probes[k][0], fruit_px, target)]
-                self._run_probes(images, [(k, s) for k in rest for s in ladders[k][1:]], batch_size, probes, merged)
+                self._run_probes(images, [(k, s) for k in rest for s in ladders[k][1:]], batch_size, probes, merged,
+                                 tiles_run)
                 for k in pending:
                     scales[k], reuse = choose_working_scale(probes[k], fruit_px, target)
                     final[k] = None if reuse is None else merged[(k, reuse.scale)]
@@ -261,6 +274,8 @@ class EllipseDetector:
                     break
         todo = [k for k in range(len(images)) if final[k] is None]
         groups = [self._tile_jobs(images[k], scales[k])[0] for k in todo]
-        for k, d in zip(todo, self._detect_tile_groups(groups, batch_size)):
+        # a probe at the working scale that covered only some tiles: those are not run again
+        known = [tiles_run.get((k, scales[k]), {}) for k in todo]
+        for k, d in zip(todo, self._detect_tile_groups(groups, batch_size, known)[0]):
             final[k] = d
         return [(d, s) for d, s in zip(final, scales)]

@@ -159,6 +159,34 @@ def test_automatic_scale_finds_the_disc_size():
     assert fixed["scale"] == pytest.approx(0.5)
 
 
+def test_the_final_pass_does_not_run_a_probes_tiles_again(monkeypatch):
+    # a 1500 x 1000 image of 40 px discs: 6 tiles at scale 1, the native probe runs 4 of them, the
+    # working scale snaps to 1, and the final pass runs only the other 2 -- with the same detections
+    # as a fixed-scale pass over all 6
+    rng = np.random.default_rng(3)
+    discs = [(float(x), float(y), 20.0) for x, y in zip(rng.uniform(40, 1460, 30), rng.uniform(40, 960, 30))]
+    img = disc_image(1500, 1000, discs)
+    det = blob_detector(tile=640, overlap=160, fruit_px=32.0)
+    shapes = []
+    run = EllipseDetector._run_jobs
+
+    def spy(self, jobs, batch_size):
+        shapes.append(len(jobs))
+        return run(self, jobs, batch_size)
+
+    monkeypatch.setattr(EllipseDetector, "_run_jobs", spy)
+    auto = det.predict([img])[0]
+    assert auto["scale"] == 1.0
+    n_tiles = len(det._tile_jobs(img, 1.0)[0])
+    native_probe, final = shapes[0], shapes[-1]
+    assert native_probe == 4 and final == n_tiles - 4
+    shapes.clear()
+    fixed = det.predict([img], scale=1.0)[0]
+    assert shapes == [n_tiles]
+    order_a, order_f = np.lexsort(auto["ellipses"][:, :2].T), np.lexsort(fixed["ellipses"][:, :2].T)
+    np.testing.assert_allclose(auto["ellipses"][order_a], fixed["ellipses"][order_f], atol=1e-4)
+
+
 def test_target_fruit_px_sets_the_working_size_but_not_the_vote_band():
     # discs 100 px across; trained on 32 px objects, calibrated to see them at 48 px
     img = disc_image(500, 400, [(120, 120, 50), (300, 200, 50), (380, 320, 50)])

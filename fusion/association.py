@@ -65,6 +65,7 @@ from .verification import TrackVerifier, VerificationConfig
 
 MIN_TRACK_VIEWS = 2  # a track: detections of one object in at least two views (what two views fix)
 MIN_STRONG_MEMBERS = 2  # an object is founded by at least two detections that are not weak
+MIN_VIEWS_ONE_STRONG = 3  # ... or, with weak_partner_seeds, by one in a track of at least this many views
 WEAK_REASON = (f"no consistent detection of the same object in another view with at least {MIN_STRONG_MEMBERS} "
                "strong ones (a low-score or high-sigma detection may join an object but never founds one)")
 
@@ -85,6 +86,13 @@ def weak_detections(scores: np.ndarray, sigmas: np.ndarray, ellipses: np.ndarray
         low = sc < config.seed_min_score
         vague = center_sigma > config.seed_max_sigma_rel * ellipse_mean_radius(e)
     return low | vague
+
+
+def _founded(n_strong: int, n_views: int, config: "AssociationConfig") -> bool:
+    """Whether a track of ``n_views`` detections, ``n_strong`` of them strong, may be an object."""
+    if n_strong >= MIN_STRONG_MEMBERS:
+        return True
+    return config.weak_partner_seeds and n_strong >= 1 and n_views >= MIN_VIEWS_ONE_STRONG
 
 
 @dataclass
@@ -134,6 +142,11 @@ class AssociationConfig:
     keeps 64 % (1 false) and 0 (no weak detections) 72-73 % with 2-5 false and precision 0.89."""
     seed_max_sigma_rel: float = 0.25
     """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
+    weak_partner_seeds: bool = True
+    """A last round over the detections left unassigned seeds pairs of one strong and one weak detection
+    (never two weak ones); an object then needs ``MIN_STRONG_MEMBERS`` strong detections, or one strong one
+    in a track of at least ``MIN_VIEWS_ONE_STRONG`` views (three mutually consistent views are evidence that
+    a lone false positive cannot give)."""
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     """Gates of the full-ellipsoid verification (:class:`fusion.verification.VerificationConfig`)."""
 
@@ -321,11 +334,12 @@ def _rank_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
     return rank
 
 
-def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray],
-                     config: AssociationConfig) -> tuple[np.ndarray, np.ndarray]:
+def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray], config: AssociationConfig,
+                     strong: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sphere hypotheses ``(centres (H, 3), radii (H,))`` from the gated detection pairs of views i and j.
 
-    Vectorised over all candidate pairs at once (see :func:`_epipolar_candidates`).
+    Vectorised over all candidate pairs at once (see :func:`_epipolar_candidates`). ``strong`` given: only
+    pairs of one strong and one weak detection seed (the strong pairs seeded an earlier round).
     """
     ai, aj = np.flatnonzero(active[i]), np.flatnonzero(active[j])
     none = (np.zeros((0, 3)), np.zeros(0))
@@ -349,6 +363,8 @@ def _pair_hypotheses(views: _Views, i: int, j: int, active: list[np.ndarray],
     r2 = radius_from_apparent_size(views.sizes[j][jb], t2, views.focals[j])
     r_mean = 0.5 * (r1 + r2)
     ok = (t1 > r1) & (t2 > r2) & (r1 > 0) & (r2 > 0)
+    if strong is not None:
+        ok &= strong[i][ia] != strong[j][jb]
     with np.errstate(divide="ignore", invalid="ignore"):
         log_ratio = np.abs(np.log(np.where(ok, r1 / np.where(ok, r2, 1.0), 1.0)))
         ok &= (gap < config.max_ray_gap * r_mean) & (log_ratio < config.max_radius_log_ratio)
@@ -755,12 +771,14 @@ def _merge_duplicate_spheres(centers: np.ndarray, radii: np.ndarray, cell: float
 
 
 def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.ndarray], config: AssociationConfig,
-                     progress: bool = False) -> list[dict[int, int]]:
+                     progress: bool = False, weak_partners: bool = False) -> list[dict[int, int]]:
     active = [~u for u in used]
-    seeding = [a & ~w for a, w in zip(active, views.weak)]  # weak detections join hypotheses, never seed them
+    strong = [a & ~w for a, w in zip(active, views.weak)]  # weak detections join hypotheses, never seed them
+    # alone; with weak_partner_seeds a strong detection may seed with a weak partner
+    seeding, need_strong = (active, strong) if weak_partners else (strong, None)
     cs, rs = [], []
     for i, j in tqdm(pairs, desc="associating", unit="view pair", file=sys.stderr, disable=not progress):
-        c, r = _pair_hypotheses(views, i, j, seeding, config)
+        c, r = _pair_hypotheses(views, i, j, seeding, config, need_strong)
         cs.append(c)
         rs.append(r)
     if not cs:
@@ -828,10 +846,19 @@ def associate(
                     left[view][d] = False
             geo += _geometric_round(views, list(combinations(range(len(views)), 2)), [~x for x in left], config)
             geo = reassign_per_view(views, geo, free, config)
+        left = [f.copy() for f in free]
+        for tr in geo:
+            for view, d in tr.items():
+                left[view][d] = False
+        if config.weak_partner_seeds and any((x & w).any() for x, w in zip(left, views.weak)):
+            # last round, leftover detections only: a strong one may seed with a weak one
+            geo += _geometric_round(views, choose_view_pairs(cameras, config), [~x for x in left], config,
+                                    weak_partners=True)
+            geo = reassign_per_view(views, geo, free, config)
     geo_ellipsoids: list[Ellipsoid | None] = [None] * len(geo)
     if geo and config.verify:
         geo, geo_ellipsoids = TrackVerifier(cameras, views.ellipses, config.verification).verify(geo, free)
-    strong = [sum(not views.weak[v][d] for v, d in tr.items()) >= MIN_STRONG_MEMBERS for tr in geo]
+    strong = [_founded(sum(not views.weak[v][d] for v, d in tr.items()), len(tr), config) for tr in geo]
     weak_only = [tr for tr, ok in zip(geo, strong) if not ok]
     geo = [tr for tr, ok in zip(geo, strong) if ok]
     geo_ellipsoids = [e for e, ok in zip(geo_ellipsoids, strong) if ok]

@@ -170,3 +170,30 @@ def test_weak_flags_from_score_and_sigma():
     sig = np.full((4, 5), np.nan)
     sig[3] = [4.0, 4.0, 1, 1, 0.1]  # centre sigma 4 px > 0.25 x 8 px
     np.testing.assert_array_equal(weak_detections(scores, sig, e, cfg), [False, True, False, True])
+
+
+def test_one_strong_detection_founds_an_object_only_with_two_weak_ones_in_three_views():
+    scene = make_scene(21, n_objects=6, n_views=3, width=320, height=240)
+    names, cams, ells = _lists(scene)
+    weak = [np.zeros(len(e), bool) for e in ells]
+    three = 2  # object 2: strong in view 0 only, weak in views 1 and 2 -> one track of three
+    two = 3  # object 3: strong in view 0, weak in view 1, not detected in view 2 -> no object
+    for v in (1, 2):
+        weak[v][scene.truth[names[v]] == three] = True
+    weak[1][scene.truth[names[1]] == two] = True
+    keep = scene.truth[names[2]] != two
+    ells[2], weak[2] = ells[2][keep], weak[2][keep]
+    truth2 = scene.truth[names[2]][keep]
+
+    def labels_of(res):
+        truth = [scene.truth[names[0]], scene.truth[names[1]], truth2]
+        return [{int(truth[v][d]) for v, d in tr.items()} for tr in res.tracks]
+
+    res = associate(cams, ells, weak=weak)
+    labels = labels_of(res)
+    assert [len(tr) for tr, lab in zip(res.tracks, labels) if lab == {three}] == [3]
+    assert not any(two in lab for lab in labels)
+    assert all(len(lab) == 1 for lab in labels)
+    # without the last round (strong + weak seeds) the object of one strong detection is not found
+    off = associate(cams, ells, weak=weak, config=AssociationConfig(weak_partner_seeds=False))
+    assert not any(three in lab for lab in labels_of(off))

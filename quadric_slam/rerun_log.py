@@ -192,7 +192,9 @@ def log_detections(rec: rr.RecordingStream, image_name: str, ellipses: np.ndarra
         labels = _score_labels(scores)
     else:
         colors, labels = detection_colors(object_ids, scores), detection_labels(object_ids)
-    rec.log(ent, rr.LineStrips2D(list(pts), radii=rr.components.Radius.ui_points(line_radii(scores)), colors=colors,
+    # one (N, P, 2) array: rerun's numpy fast path (a list of strips is converted strip by strip)
+    strips = np.ascontiguousarray(pts, dtype=np.float32)
+    rec.log(ent, rr.LineStrips2D(strips, radii=rr.components.Radius.ui_points(line_radii(scores)), colors=colors,
                                  labels=labels, show_labels=True), static=True)
 
 

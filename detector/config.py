@@ -5,6 +5,8 @@ always travels with the exact model that produced it.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
 
@@ -133,6 +135,12 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.feature_region not in FEATURE_REGIONS:
             raise ValueError(f"feature_region must be one of {FEATURE_REGIONS}, got {self.feature_region!r}")
+        if not self.fruit_px > 0:
+            raise ValueError(f"model config field 'fruit_px' must be a positive number, got {self.fruit_px!r}")
+        t = self.target_fruit_px
+        number = isinstance(t, (int, float)) and not isinstance(t, bool)
+        if t is not None and not (number and math.isfinite(t) and t > 0):
+            raise ValueError(f"model config field 'target_fruit_px' must be a positive number or null, got {t!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

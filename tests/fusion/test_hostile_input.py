@@ -120,19 +120,23 @@ def test_localize_rrd_naming_a_folder_exit_2(scene_dir, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_weights_config_with_a_bad_type_exit_2(scene_dir, tmp_path, capsys):
+@pytest.mark.parametrize("field, value, words", [("image_size", "big", ["integer"]),
+                                                 ("target_fruit_px", "big", ["positive number"]),
+                                                 ("target_fruit_px", -40, ["positive number"]),
+                                                 ("fruit_px", 0, ["positive number"])])
+def test_weights_config_with_a_bad_value_exit_2(scene_dir, tmp_path, capsys, field, value, words):
     from detector.inference import DEFAULT_WEIGHTS
 
     d = _copy(scene_dir, tmp_path)
     w = tmp_path / "w.safetensors"
     shutil.copy(DEFAULT_WEIGHTS, w)
     cfg = json.loads(Path(DEFAULT_WEIGHTS).with_suffix(".json").read_text())
-    cfg["model"]["image_size"] = "big"
+    cfg["model"][field] = value
     w.with_suffix(".json").write_text(json.dumps(cfg))
     code = localize_main(["--views", str(d), "--poses", str(d / "poses.json"), "--weights", str(w),
                           "--out", str(tmp_path / "out"), "--quiet"])
     assert code == 2
-    _assert_one_line(capsys, "w.json", "image_size", "integer")
+    _assert_one_line(capsys, "w.json", field, *words)
 
 
 @pytest.mark.parametrize("case, words", [("a_folder", ["--out", "folder"]),

@@ -773,8 +773,9 @@ def _merge_duplicate_spheres(centers: np.ndarray, radii: np.ndarray, cell: float
 def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.ndarray], config: AssociationConfig,
                      progress: bool = False, weak_partners: bool = False) -> list[dict[int, int]]:
     active = [~u for u in used]
-    strong = [a & ~w for a, w in zip(active, views.weak)]  # weak detections join hypotheses, never seed them
-    # alone; with weak_partner_seeds a strong detection may seed with a weak partner
+    # weak detections join hypotheses but never seed one alone: pairs of strong ones seed, and with
+    # ``weak_partners`` pairs of one strong and one weak detection
+    strong = [a & ~w for a, w in zip(active, views.weak)]
     seeding, need_strong = (active, strong) if weak_partners else (strong, None)
     cs, rs = [], []
     for i, j in tqdm(pairs, desc="associating", unit="view pair", file=sys.stderr, disable=not progress):
@@ -798,6 +799,15 @@ def _geometric_round(views: _Views, pairs: list[tuple[int, int]], used: list[np.
     for view, u in enumerate(trial):
         used[view] |= u
     return tracks
+
+
+def _leftover(free: list[np.ndarray], tracks: list[dict[int, int]]) -> list[np.ndarray]:
+    """Per view, the detections open to association (``free``) that none of ``tracks`` holds."""
+    left = [f.copy() for f in free]
+    for tr in tracks:
+        for view, d in tr.items():
+            left[view][d] = False
+    return left
 
 
 def associate(
@@ -840,16 +850,10 @@ def associate(
         for _ in range(2):
             geo = reassign_per_view(views, geo, free, config)
         if len(views) > config.all_pairs_up_to:  # second round: every view pair, leftover detections only
-            left = [f.copy() for f in free]
-            for tr in geo:
-                for view, d in tr.items():
-                    left[view][d] = False
+            left = _leftover(free, geo)
             geo += _geometric_round(views, list(combinations(range(len(views)), 2)), [~x for x in left], config)
             geo = reassign_per_view(views, geo, free, config)
-        left = [f.copy() for f in free]
-        for tr in geo:
-            for view, d in tr.items():
-                left[view][d] = False
+        left = _leftover(free, geo)
         if config.weak_partner_seeds and any((x & w).any() for x, w in zip(left, views.weak)):
             # last round, leftover detections only: a strong one may seed with a weak one
             geo += _geometric_round(views, choose_view_pairs(cameras, config), [~x for x in left], config,

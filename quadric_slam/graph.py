@@ -322,10 +322,9 @@ def refine_ellipsoids(
         log_radii[i] = result.atVector(_radii_key(i))
         poses[i] = pose
         ellipsoids[i] = Ellipsoid(pose[:3, 3].copy(), np.exp(log_radii[i]), pose[:3, :3].copy())
-    if active:
-        for i, value in zip(active, _reprojection_rms([poses[i] for i in active], [log_radii[i] for i in active],
-                                                      [observations[i] for i in active], refined_arrays)):
-            rms[i] = value
+    for i, value in zip(active, _reprojection_rms([poses[i] for i in active], [log_radii[i] for i in active],
+                                                  [observations[i] for i in active], refined_arrays)):
+        rms[i] = value
 
     covariances: list[np.ndarray | None] = [None] * len(initial)
     if compute_covariance:

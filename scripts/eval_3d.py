@@ -62,7 +62,7 @@ from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
 from fusion.pipeline import localize_detections
 from fusion.report import ELONGATED_RATIO, _means, build_report
 from quadric_slam.ellipsoid import project_ellipsoids
-from quadric_slam.errors import InputError
+from quadric_slam.errors import InputError, positive_float
 from quadric_slam.json_fields import integer as json_integer
 from quadric_slam.scene_io import (
     Detection, atomic_write_json, atomic_write_text, load_detections, load_ellipsoids, load_poses, save_detections)
@@ -278,9 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-thresh", type=float, default=DEFAULT_SCORE_THRESH,
                    help=f"fuse detections scoring at least this (default {DEFAULT_SCORE_THRESH}, as localize)")
     size = p.add_mutually_exclusive_group()
-    size.add_argument("--scale", type=float,
+    size.add_argument("--scale", type=positive_float,
                       help="fixed working scale of the detector (model px per image px); default automatic")
-    size.add_argument("--fruit-px", type=float, help="the fruit's typical diameter in image px (sets the scale)")
+    size.add_argument("--fruit-px", type=positive_float,
+                      help="the fruit's typical diameter in image px (sets the scale)")
     return p
 
 
@@ -299,11 +300,6 @@ def main(argv: list[str] | None = None) -> int:
         rows_spec.append(("Mask R-CNN+, 3 views", "scenes", "baseline", False))
     tmp = None
     cache_dir = Path(args.cache_dir) if args.cache_dir else Path(tmp := tempfile.mkdtemp(prefix="eval3d_dets_"))
-    for name in ("scale", "fruit_px"):
-        value = getattr(args, name)
-        if value is not None and not (np.isfinite(value) and value > 0):
-            print(f"error: --{name.replace('_', '-')} must be a positive number, got {value}", file=sys.stderr)
-            return 2
     cache = DetectionCache(cache_dir, args.score_thresh, args.scale, args.fruit_px)
     weights_of = {"ellipse_rcnn": args.weights, "baseline": args.baseline_weights, "gt": None}
     try:

@@ -26,7 +26,7 @@ import tempfile
 from pathlib import Path
 
 from eval.detector_eval import command_line
-from quadric_slam.errors import InputError, run_command
+from quadric_slam.errors import InputError, positive_float, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
 
 EVAL_3D = Path(__file__).resolve().with_name("eval_3d.py")
@@ -114,12 +114,13 @@ def markdown(doc: dict) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, help="native-scale weights (.safetensors with its .json)")
-    p.add_argument("--targets", type=float, nargs="+", help="candidate target diameters (px at the model input)")
+    p.add_argument("--targets", type=positive_float, nargs="+",
+                   help="candidate target diameters (px at the model input)")
     p.add_argument("--scenes", nargs="*", default=[], help="3-view scene sets (scripts/eval_3d.py --scenes)")
     p.add_argument("--real-set", action="append", default=[], help="a real split's annotations.json (repeatable)")
     p.add_argument("--out", help="output stem: writes OUT.json and OUT.md")
     p.add_argument("--threads", type=int, help="torch CPU threads of the 3D runs")
-    p.add_argument("--write", type=float, metavar="T",
+    p.add_argument("--write", type=positive_float, metavar="T",
                    help="store target_fruit_px = T in the weights' JSON (with OUT.json's table, if given)")
     return p
 
@@ -135,9 +136,6 @@ def main(argv: list[str] | None = None) -> int:
         base = json.loads(config.read_text())
         if int(base["model"].get("image_size", 0)) > 0:
             raise InputError(str(config), "model", "image_size", "not a native-scale model (image_size > 0)")
-        for t in (args.targets or []) + ([args.write] if args.write is not None else []):
-            if not t > 0:
-                raise InputError("command line", None, "--targets/--write", f"target sizes must be positive, got {t:g}")
         if args.write is not None and not args.targets:
             doc = json.loads(Path(args.out).with_suffix(".json").read_text()) if args.out else None
             base["model"]["target_fruit_px"] = float(args.write)

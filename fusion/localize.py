@@ -257,18 +257,39 @@ def recording_markdown(report_text: str) -> str:
     return "\n".join(ln for ln in report_text.splitlines() if not ln.startswith("![")) + "\n"
 
 
-def write_recording(path: Path, cameras, images, detections, result, gt_records, report, report_text: str) -> None:
-    """The Rerun recording (:mod:`quadric_slam.rerun_log`) saved to ``path``, a file of the staged output set
-    (:mod:`fusion.output_set` moves it into place with the rest, or removes it on failure).
+def recording_inputs(cameras, images, detections, result, gt_records, report, report_text: str) -> dict:
+    """:func:`write_recording`'s arguments for a run: cameras (with the refined poses), images, each view's
+    ellipses and scores as arrays, the estimates and the ground truth (cheap to send to an output worker)."""
+    _, gt_labels = _gt_labels(report) if report else ({}, {})
+    gt = gt_records or []
+    return {
+        "cameras": {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world))
+                    for n, c in cameras.items()},
+        "images": images,
+        "detections": {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds])
+                       for n, ds in detections.items()},
+        "estimates": [o.ellipsoid for o in result.objects], "estimate_ids": [o.id for o in result.objects],
+        "object_detections": {o.id: o.detections for o in result.objects},
+        "ground_truth": [r.ellipsoid for r in gt], "ground_truth_ids": [r.id for r in gt],
+        "ground_truth_labels": [gt_labels.get(r.id, f"GT {r.id}") for r in gt] if gt_records else None,
+        "report_markdown": recording_markdown(report_text),
+    }
 
-    2D ellipses take their object's colour (grey: no object), the fruit table ``report_text`` is logged
-    as markdown; ``--spawn`` / ``--serve`` open the finished file afterwards (:mod:`fusion.viewer`).
+
+def write_recording(path: Path, cameras, images, detections, estimates, estimate_ids, object_detections,
+                    ground_truth, ground_truth_ids, ground_truth_labels, report_markdown: str) -> None:
+    """The Rerun recording (:mod:`quadric_slam.rerun_log`) saved to ``path``, a file of the staged output set
+    (:mod:`fusion.output_set` moves it into place with the rest, or removes it on failure). The arguments are
+    :func:`recording_inputs`'s.
+
+    2D ellipses take their object's colour (grey: no object), the fruit table is logged as markdown;
+    ``--spawn`` / ``--serve`` open the finished file afterwards (:mod:`fusion.viewer`).
     """
     from quadric_slam import rerun_log
 
     names = list(cameras)
-    if result.objects:
-        target = np.mean([o.ellipsoid.center for o in result.objects], axis=0)
+    if estimates:
+        target = np.mean([e.center for e in estimates], axis=0)
     else:
         from quadric_slam.camera import triangulate_rays  # where the optical axes meet
 
@@ -276,23 +297,16 @@ def write_recording(path: Path, cameras, images, detections, result, gt_records,
                                   np.stack([c.camera_to_world[:3, 2] for c in cameras.values()]), ridge=1e-12)
     bp = rerun_log.default_blueprint(names, rerun_log.framing_eye(list(cameras.values()), target), report=True)
     rec = rerun_log.new_recording()
-    path.parent.mkdir(parents=True, exist_ok=True)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     rec.save(str(path), default_blueprint=bp)
-    _, gt_labels = _gt_labels(report) if report else ({}, {})
-    cams = {n: Camera(c.K, c.width, c.height, result.camera_to_world.get(n, c.camera_to_world))
-            for n, c in cameras.items()}
-    ids = rerun_log.detection_object_ids({n: len(ds) for n, ds in detections.items()},
-                                         {o.id: o.detections for o in result.objects})
+    ids = rerun_log.detection_object_ids({n: len(e) for n, (e, _) in detections.items()}, object_detections)
     try:
         rerun_log.log_scene(
-            rec, cams, images,
-            {n: (np.array([d.ellipse for d in ds]).reshape(-1, 5), [d.score for d in ds])
-             for n, ds in detections.items()},
-            estimates=[o.ellipsoid for o in result.objects], estimate_ids=[o.id for o in result.objects],
-            ground_truth=[r.ellipsoid for r in gt_records] if gt_records else (),
-            ground_truth_ids=[r.id for r in gt_records] if gt_records else (),
-            ground_truth_labels=[gt_labels.get(r.id, f"GT {r.id}") for r in gt_records] if gt_records else None,
-            detection_ids=ids, report_markdown=recording_markdown(report_text),
+            rec, cameras, images, detections,
+            estimates=estimates, estimate_ids=estimate_ids,
+            ground_truth=ground_truth, ground_truth_ids=ground_truth_ids,
+            ground_truth_labels=ground_truth_labels,
+            detection_ids=ids, report_markdown=report_markdown,
         )
         rec.flush()
     finally:
@@ -348,6 +362,23 @@ def run(args: argparse.Namespace) -> int:
         detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh)
     detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
 
+    # a large run writes its recording and size plot through a helper process (fusion.output_worker)
+    from .output_worker import OutputWorker, worth_a_worker
+
+    worker = OutputWorker.start() if worth_a_worker(sum(map(len, detections.values())), images) else None
+    try:
+        _fuse_and_write(args, cameras, images, detections, gt_records, scale_free, out, rrd, progress, worker)
+    finally:
+        if worker is not None:
+            worker.close()
+    open_viewer(rrd, args.spawn, args.serve, PROG)
+    return 0
+
+
+def _fuse_and_write(args: argparse.Namespace, cameras, images, detections, gt_records, scale_free: bool,
+                    out: Path, rrd: Path, progress: bool, worker) -> None:
+    """Steps 2 and 3 of :func:`run`: fuse the detections, then write the output set (the recording and the
+    size plot through ``worker`` when there is one)."""
     # 2. compute
     from .pipeline import localize_detections
     from .report import build_report, report_markdown
@@ -372,9 +403,10 @@ def run(args: argparse.Namespace) -> int:
         report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                               [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
 
-    # 3. write: every output staged beside --out, then the set moved into place in one step
+    # 3. write: every output staged beside --out, then the set moved into place in one step (the recording
+    # and the size plot by the output worker when there is one, while this process writes the rest)
     from quadric_slam.mesh_export import export_ellipsoids
-    from quadric_slam.rerun_log import object_colors
+    from quadric_slam.object_colors import object_colors
 
     from .fruit_table import fruit_csv, fruit_rows, summary_markdown, write_plot
     from .output_set import staged_output
@@ -386,6 +418,12 @@ def run(args: argparse.Namespace) -> int:
         text += "\n" + report_markdown(report, title="Errors against the ground truth").replace("# ", "## ", 1)
     with staged_output(out) as staged:
         d = staged.dir
+        inside = _inside(rrd, out)
+        rrd_staged = d / inside if inside else staged.outside(rrd)
+        recording = recording_inputs(cameras, images, detections, result, gt_records, report, text)
+        if worker is not None:
+            worker.submit("recording", path=rrd_staged, **recording)
+            worker.submit("plot", path=d / "fruit_sizes.png", rows=rows)
         save_detections(d / "detections.json", detections)
         doc = ellipsoids_document(result, args.refine_poses, "m" if metric else "model",
                                   detections_sha256=file_sha256(d / "detections.json"))
@@ -394,12 +432,13 @@ def run(args: argparse.Namespace) -> int:
             atomic_write_json(d / "report.json", report)
         atomic_write_text(d / "report.md", text)
         atomic_write_text(d / "fruit.csv", fruit_csv(rows, report is not None))
-        write_plot(d / "fruit_sizes.png", rows)
         export_ellipsoids(d / "ellipsoids.ply", [o.ellipsoid for o in result.objects],
                           object_colors([o.id for o in result.objects]))
-        inside = _inside(rrd, out)
-        write_recording(d / inside if inside else staged.outside(rrd), cameras, images, detections, result,
-                        gt_records, report, text)
+        if worker is None:
+            write_plot(d / "fruit_sizes.png", rows)
+            write_recording(rrd_staged, **recording)
+        else:
+            worker.wait()
 
     for w in result.warnings:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
@@ -412,8 +451,6 @@ def run(args: argparse.Namespace) -> int:
             msg += (f"; mean errors {pos if pos is not None else float('nan'):.2f} cm, "
                     f"{size if size is not None else float('nan'):.2f} %")
         print(msg, file=sys.stderr)
-    open_viewer(rrd, args.spawn, args.serve, PROG)
-    return 0
 
 
 def _terminate(signum, frame):  # SIGTERM ends the run like Ctrl-C: staged outputs are cleaned up

@@ -22,7 +22,6 @@ a grid of the camera images beside the 3D view, with the fruit table below the
 """
 from __future__ import annotations
 
-import colorsys
 import re
 from collections.abc import Mapping, Sequence
 
@@ -34,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from .camera import Camera
 from .ellipse import sample_ellipse_points
 from .ellipsoid import Ellipsoid
+from .object_colors import object_colors
 
 APPLICATION_ID = "ellipse_rcnn_3d"
 CAMERAS_ROOT = "world/cameras"
@@ -57,15 +57,6 @@ def view_entity_name(image_name: str) -> str:
 
 def camera_entity(image_name: str) -> str:
     return f"{CAMERAS_ROOT}/{view_entity_name(image_name)}"
-
-
-def object_colors(ids: Sequence[int]) -> np.ndarray:
-    """Distinct RGB colours (uint8, (N, 3)) per object id (golden-ratio hues)."""
-    out = np.zeros((len(ids), 3), np.uint8)
-    for k, i in enumerate(ids):
-        r, g, b = colorsys.hsv_to_rgb((0.11 + 0.618034 * int(i)) % 1.0, 0.65, 0.95)
-        out[k] = (int(255 * r), int(255 * g), int(255 * b))
-    return out
 
 
 def detection_object_ids(n_per_view: Mapping[str, int],

@@ -137,6 +137,7 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
 
 
 def _jsonable(obj: Any) -> Any:
+    """``obj`` as plain JSON types (numpy arrays and scalars, tuples, paths, mapping keys as strings)."""
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
@@ -150,19 +151,44 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def _json_default(obj: Any) -> Any:
+    """The encoder's hook for what JSON has no type for (the common cases of :func:`_jsonable`)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
+
+
+# one-line values: the C encoder (json uses it only without ``indent``), numpy converted as it goes
+_ONE_LINE = json.JSONEncoder(allow_nan=False, default=_json_default)
+
+
 def _dumps_layered(obj: Any, indent: int, levels: int, depth: int = 0) -> str:
     """JSON text with the outer ``levels`` of objects and arrays indented, one line for each value below.
 
     The one-line values go through the C encoder (``json.dumps`` without ``indent`` is pure Python only
     with it), so large files of records (detections, ellipsoids) are written several times faster.
     """
-    if depth >= levels or not isinstance(obj, (dict, list)) or not obj:
-        return json.dumps(obj, allow_nan=False)
+    if isinstance(obj, np.ndarray) and depth < levels:
+        obj = obj.tolist()
+    if depth >= levels or not isinstance(obj, (Mapping, list, tuple)) or not obj:
+        return _ONE_LINE.encode(obj)
     pad, inner = " " * (indent * depth), " " * (indent * (depth + 1))
-    if isinstance(obj, dict):
+    if isinstance(obj, Mapping):
         items = [f"{inner}{json.dumps(str(k))}: {_dumps_layered(v, indent, levels, depth + 1)}" for k, v in obj.items()]
         return "{\n" + ",\n".join(items) + "\n" + pad + "}"
     return "[\n" + ",\n".join(inner + _dumps_layered(v, indent, levels, depth + 1) for v in obj) + "\n" + pad + "]"
+
+
+def _dumps(obj: Any, indent: int | None, one_line_below: int | None) -> str:
+    if indent is not None and one_line_below is not None:
+        return _dumps_layered(obj, indent, one_line_below)
+    return json.dumps(obj, indent=indent, allow_nan=False, default=_json_default)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2,
@@ -173,11 +199,10 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2,
     (for large files of records; None: every level indented). Raises ``ValueError`` (before touching ``path``)
     for NaN or infinite numbers, which JSON cannot represent.
     """
-    data = _jsonable(obj)
-    if indent is not None and one_line_below is not None:
-        text = _dumps_layered(data, indent, one_line_below)
-    else:
-        text = json.dumps(data, indent=indent, allow_nan=False)
+    try:  # numpy converted by the encoder as it goes (no copy of the whole document first) ...
+        text = _dumps(obj, indent, one_line_below)
+    except TypeError:  # ... unless a mapping has keys JSON cannot take (numpy integers): convert first
+        text = _dumps(_jsonable(obj), indent, one_line_below)
     atomic_write_text(path, text + "\n")
 
 

@@ -4,8 +4,6 @@ output; Ctrl-C is the main process's alone."""
 from __future__ import annotations
 
 import os
-import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +59,7 @@ def test_the_worker_writes_the_files_localize_writes_itself(scene_dir, tmp_path,
     monkeypatch.setattr(OutputWorker, "start", classmethod(counting_start))
     assert _run(scene_dir, tmp_path / "worker") == 0
     assert len(started) == 1 and started[0] is not None
-    assert not started[0]._process.is_alive()  # closed when the run ended
+    assert started[0]._process.poll() is not None  # closed when the run ended
     inline, worker = tmp_path / "inline", tmp_path / "worker"
     assert sorted(p.name for p in inline.iterdir()) == sorted(p.name for p in worker.iterdir())
     for name in ("fruit_sizes.png", "ellipsoids.json", "ellipsoids.ply", "report.md", "fruit.csv"):
@@ -98,14 +96,21 @@ def test_a_failing_worker_leaves_no_output(scene_dir, tmp_path, monkeypatch, cap
 def test_ctrl_c_is_the_main_process_s(tmp_path):
     w = OutputWorker()
     try:
-        os.kill(w._process.pid, signal.SIGINT)
-        time.sleep(0.5)
-        assert w._process.is_alive()  # ignored there: no traceback from the worker, the main process decides
+        # the terminal's SIGINT goes to the foreground process group: the worker is in a session of its own
+        assert os.getsid(w._process.pid) != os.getsid(0)
+        assert os.getpgid(w._process.pid) != os.getpgid(0)
         w.submit("plot", path=tmp_path / "p.png", rows=[])
         w.wait()
     finally:
         w.close()
-    assert (tmp_path / "p.png").is_file() and w._process.exitcode == 0
+    assert (tmp_path / "p.png").is_file() and w._process.returncode == 0
+
+
+def test_a_worker_whose_main_process_is_gone_ends(tmp_path):
+    w = OutputWorker()
+    w._jobs.close()  # what the end of the main process does to the job pipe
+    assert w._process.wait(30) == 0
+    w._answers.close()
 
 
 def test_closing_with_a_job_running_terminates_the_worker(tmp_path):
@@ -113,4 +118,4 @@ def test_closing_with_a_job_running_terminates_the_worker(tmp_path):
     w.submit("plot", path=tmp_path / "p.png", rows=[{"diameter0_mm": 1.0, "diameter1_mm": 1.0,
                                                       "diameter2_mm": 1.0}] * 10)
     w.close()  # e.g. Ctrl-C in the main process while the worker draws
-    assert not w._process.is_alive()
+    assert w._process.poll() is not None

@@ -191,7 +191,7 @@ def _inside(path: Path, folder: Path) -> str | None:
 #: (data/val3d_128 and data/val3d_512, 12 settings x 3 views each, seed 7; results/val3d/): against 0.5
 #: (the calibrated F1-best point of single photos) it finds 11-12 % more of the fruit with as few false
 #: objects, because a fruit needs only two of its views and a false detection rarely finds a partner.
-DEFAULT_SCORE_THRESH = 0.3
+DEFAULT_SCORE_THRESH = 0.1  # chosen on the validation scenes (README, 3D results; results/val3d/score_thresh.md)
 
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,

@@ -52,16 +52,19 @@ def worth_a_worker(n_detections: int, images: Mapping[str, np.ndarray | None]) -
 
 def _serve(jobs: Connection, answers: Connection) -> None:
     """The worker's loop: preload, then run ``(module, function, kwargs)`` messages until ``None`` (or until
-    the main process is gone), answering each with ``None`` (done) or the exception it raised."""
+    the main process is gone), answering each with ``None`` (done) or the exception it raised. Ends the
+    process at once then (``os._exit``: the unloading of rerun and matplotlib would keep ``close`` waiting)."""
     for name in PRELOAD:
         importlib.import_module(name)
     while True:
         try:
             msg = jobs.recv()
         except EOFError:
-            return
-        if msg is None:
-            return
+            msg = None
+        if msg is None:  # every job's files are written and closed: skip the interpreter's slow teardown
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
         module, fn, kwargs = msg
         try:
             getattr(importlib.import_module(module), fn)(**kwargs)

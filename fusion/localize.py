@@ -188,10 +188,11 @@ def _inside(path: Path, folder: Path) -> str | None:
 
 
 #: detections of the shipped detector below this score are not fused. Chosen on the validation scenes
-#: (data/val3d_128 and data/val3d_512, 12 settings x 3 views each, seed 7; results/val3d/): against 0.5
-#: (the calibrated F1-best point of single photos) it finds 11-12 % more of the fruit with as few false
-#: objects, because a fruit needs only two of its views and a false detection rarely finds a partner.
-DEFAULT_SCORE_THRESH = 0.1  # chosen on the validation scenes (README, 3D results; results/val3d/score_thresh.md)
+#: (data/val3d_128 and data/val3d_512, 12 settings x 3 views each, seed 7; results/val3d/score_thresh/README.md):
+#: from 0.3 down to 0.1 both the soup and stage 3 find more of the fruit with no more false objects, since a
+#: weak detection (under AssociationConfig.seed_min_score) joins an object but never founds one with another
+#: weak one; 0.05 is as good there, 0.1 keeps a margin against the clutter of real photos.
+DEFAULT_SCORE_THRESH = 0.1
 
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,

@@ -56,6 +56,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 from detector.coco_format import read_ellipse_coco_set
+from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
@@ -111,7 +112,7 @@ class DetectionCache:
 
     def get(self, weights: str, setting: Path, cameras, images_of) -> dict[str, list[Detection]]:
         # the weights and their config: a calibration (score shift, target size) changes the detections
-        config = Path(weights).with_suffix(".json")
+        config = config_path_for(weights)
         tag = self._tags.setdefault(weights, sha256_prefix(weights) + (
             f"_{sha256_prefix(config, 8)}" if config.is_file() else ""))
         # the scene set's full path, not its folder name: two sets may both be called scenes3d_3view

@@ -25,6 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from detector.weights_io import config_path_for
 from eval.detector_eval import command_line
 from quadric_slam.errors import InputError, positive_float, run_command
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text
@@ -41,9 +42,9 @@ def weights_with_target(weights: Path, target: float, folder: Path) -> Path:
         os.link(weights, out)
     except OSError:
         shutil.copyfile(weights, out)
-    doc = json.loads(weights.with_suffix(".json").read_text())
+    doc = json.loads(config_path_for(weights).read_text())
     doc["model"]["target_fruit_px"] = float(target)
-    atomic_write_json(out.with_suffix(".json"), doc)
+    atomic_write_json(config_path_for(out), doc)
     return out
 
 
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         weights = Path(args.weights)
-        config = weights.with_suffix(".json")
+        config = config_path_for(weights)
         if not weights.is_file() or not config.is_file():
             raise InputError(str(weights), None, None, "no such weights file (or no .json beside it)")
         base = json.loads(config.read_text())

@@ -46,6 +46,7 @@ from quadric_slam.scene_io import Detection
 
 from .association import AssociationConfig, associate, weak_detections
 from .initialization import CameraStack, initialize_ellipsoid
+from .negative_evidence import MIN_UNEXPLAINED_MISSES, unexplained_misses
 from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, parse_shape_prior, shape_prior_arg  # noqa: F401
 
 REFINE_BATCH_OBJECTS = 32  # objects per GTSAM graph when the camera poses are fixed
@@ -104,6 +105,7 @@ def localize_detections(
     max_aspect: float = MAX_ASPECT,
     shape_prior: ShapePrior | None = DEFAULT_SHAPE_PRIOR,
     shape_prior_mode: str = "auto",
+    min_unexplained_misses: int | None = MIN_UNEXPLAINED_MISSES,
     progress: bool = False,
 ) -> LocalizationResult:
     """Locate the objects seen in ``detections`` (image name -> detections) by ``cameras`` (image name -> Camera).
@@ -119,6 +121,8 @@ def localize_detections(
     views with no detections. A detection view not in ``cameras`` raises ``KeyError``
     (the command checks this as bad input first).
     ``shape_prior`` / ``shape_prior_mode``: see the module docstring (step 4).
+    ``min_unexplained_misses``: a two-view object that projects, uncovered by any detection, into this
+    many other views is listed as unlocalized (:mod:`fusion.negative_evidence`; None: never).
     """
     if min_views < 2:
         raise ValueError(f"min_views must be at least 2, got {min_views}")
@@ -151,6 +155,7 @@ def localize_detections(
 
     # closed-form initialisation per object
     stack = CameraStack.of(cams)
+    sizes = np.array([[c.width, c.height] for c in cams], float)
     initial: list[Ellipsoid] = []
     kept: list[int] = []
     taken_ids = {i for i in assoc.track_ids if i is not None}
@@ -239,6 +244,14 @@ def localize_detections(
                 refs, f"implausible shape: radii {radii[2]:.3g}/{radii[0]:.3g} m, more than {max_aspect:g}:1 "
                       "(detections of different objects, or false detections, that happen to fit)"))
             continue
+        if min_unexplained_misses is not None and len(refs) == 2:
+            missed = unexplained_misses(refined_e[k], stack.P, sizes, ellipses, set(assoc.tracks[ti]))
+            if len(missed) >= min_unexplained_misses:
+                result.unlocalized.append(Unlocalized(
+                    refs, f"seen in 2 views, but not detected where it projects in {len(missed)} others "
+                          f"({', '.join(names[v] for v in missed)}) with no detection covering it there "
+                          "(likely false detections that happen to fit)"))
+                continue
         result.objects.append(LocalizedObject(
             id=track_ids[k], ellipsoid=refined_e[k], views=[r[0] for r in refs], detections=refs,
             reprojection_rms_px=rms, covariance=refined_cov[k]))

@@ -1,0 +1,71 @@
+"""Negative evidence: a two-view object that projects, with nothing detected there, into other views is dropped."""
+from __future__ import annotations
+
+import numpy as np
+
+from eval.fusion_scenes import make_scene
+from fusion.initialization import CameraStack
+from fusion.negative_evidence import MIN_UNEXPLAINED_MISSES, unexplained_misses
+from fusion.pipeline import localize_detections
+from quadric_slam.ellipsoid import Ellipsoid
+from quadric_slam.scene_io import Detection
+
+
+def _one_object_scene(n_views: int = 5):
+    scene = make_scene(3, n_objects=1, n_views=n_views, width=320, height=240)
+    names = list(scene.cameras)
+    # every view sees the object (its centre is inside each image), as an exact ellipse
+    assert all(len(scene.ellipses[n]) == 1 for n in names)
+    return scene, names
+
+
+def test_unexplained_misses_counts_uncovered_views_only():
+    scene, names = _one_object_scene()
+    cams = [scene.cameras[n] for n in names]
+    stack = CameraStack.of(cams)
+    sizes = np.array([[c.width, c.height] for c in cams], float)
+    obj = scene.ellipsoids[0]
+    exact = [scene.ellipses[n] for n in names]
+    # detected everywhere: nothing missing
+    assert len(unexplained_misses(obj, stack.P, sizes, exact, {0, 1})) == 0
+    # nothing detected in views 2-4: three misses, the two seen views never counted
+    empty = [exact[0], exact[1]] + [np.zeros((0, 5))] * 3
+    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, empty, {0, 1}), [2, 3, 4])
+    # a larger detection covering the object's place in view 2 (an occluder) explains that view
+    cover = exact[2].copy()
+    cover[:, 0] += 0.6 * cover[:, 2]
+    cover[:, 2:4] *= 2.0
+    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover] + empty[3:],
+                                                     {0, 1}), [3, 4])
+    # a small detection whose centre lies inside the object's image explains it too
+    small = exact[3].copy()
+    small[:, 2:4] *= 0.2
+    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover, small, empty[4]],
+                                                     {0, 1}), [4])
+    # a detection elsewhere in the image does not
+    far = exact[4].copy()
+    far[:, 0] = (far[:, 0] + 150.0) % 320.0
+    assert 4 in unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover, small, far], {0, 1})
+    # an object behind a camera, or whose image centre is outside the image, is not a miss there
+    behind = Ellipsoid(cams[4].center - 0.5 * (obj.center - cams[4].center), obj.radii, obj.rotation)
+    assert 4 not in unexplained_misses(behind, stack.P, sizes, empty, {0, 1})
+
+
+def test_pipeline_drops_a_two_view_object_missed_in_clear_view_and_keeps_others():
+    scene, names = _one_object_scene()
+    dets = {n: [Detection(ellipse=scene.ellipses[n][0])] for n in names}
+    two = {names[0]: dets[names[0]], names[1]: dets[names[1]]}
+    res = localize_detections(scene.cameras, two)
+    assert not res.objects
+    reason = [u.reason for u in res.unlocalized if len(u.detections) == 2][0]
+    assert reason.startswith("seen in 2 views, but not detected where it projects in 3 others")
+    assert MIN_UNEXPLAINED_MISSES <= 3
+    # off: the same detections give the object
+    assert len(localize_detections(scene.cameras, two, min_unexplained_misses=None).objects) == 1
+    # a 3-view setting: one other view, one miss (a detector missing a partly hidden fruit there): kept
+    three_cams = {n: scene.cameras[n] for n in names[:3]}
+    kept = localize_detections(three_cams, two)
+    assert len(kept.objects) == 1 and len(kept.objects[0].views) == 2
+    # three views: never doubted here (the track verification tests them)
+    three = {n: dets[n] for n in names[:3]}
+    assert len(localize_detections(scene.cameras, three).objects) == 1

@@ -4,7 +4,7 @@
 
     localize --views DIR --poses POSES.json [--detections DETS.json] [--weights FILE]
              [--gt GT.json] [--out DIR] [--rrd FILE] [--spawn | --serve]
-             [--refine-poses] [--min-views N] [--no-sigma]
+             [--refine-poses] [--min-views N] [--unexplained-misses N] [--no-sigma]
 
 Reads the scene folder (images + poses.json; without ``--detections`` the
 shipped Ellipse R-CNN weights, or ``--weights``, detect the objects), associates
@@ -57,6 +57,7 @@ from quadric_slam.scene_io import (
     save_detections,
 )
 
+from .negative_evidence import MIN_UNEXPLAINED_MISSES
 from .viewer import check_viewer, open_viewer
 
 DEFAULT_OUT = "localize_out"
@@ -111,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine the camera poses too (priors at the input poses)")
     p.add_argument("--min-views", type=int, default=2,
                    help="objects seen in fewer views are not localized (default 2, at least 2)")
+    p.add_argument("--unexplained-misses", type=int, default=MIN_UNEXPLAINED_MISSES, metavar="N",
+                   help="drop a two-view object that projects into N or more other views with no detection "
+                        f"covering its place (likely two false detections; default {MIN_UNEXPLAINED_MISSES}, "
+                        "0: never; fusion/negative_evidence.py)")
     p.add_argument("--no-sigma", action="store_true",
                    help="ignore the detections' sigma (1 px for every ellipse parameter)")
     from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, shape_prior_arg
@@ -340,6 +345,8 @@ def run(args: argparse.Namespace) -> int:
     rrd = Path(args.rrd) if args.rrd else out / "recording.rrd"
     if args.min_views < 2:
         raise InputError("--min-views", None, None, f"must be at least 2, got {args.min_views}")
+    if args.unexplained_misses < 0:
+        raise InputError("--unexplained-misses", None, None, f"must be 0 (never drop) or more, got {args.unexplained_misses}")
 
     # 1. validate every input before writing anything
     cameras = load_poses(args.poses, views_dir)
@@ -387,7 +394,8 @@ def _fuse_and_write(args: argparse.Namespace, cameras, images, detections, gt_re
     def fuse(cams):
         return localize_detections(cams, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
                                    refine_poses=args.refine_poses, shape_prior=args.shape_prior,
-                                   shape_prior_mode=args.shape_prior_mode, progress=progress)
+                                   shape_prior_mode=args.shape_prior_mode,
+                                   min_unexplained_misses=args.unexplained_misses or None, progress=progress)
 
     t0 = time.perf_counter()
     result = fuse(cameras)

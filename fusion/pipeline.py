@@ -25,6 +25,9 @@
    ``"auto"`` does not have (0.0000); with 1 px noise it helps (size error,
    wide 3.59 -> 3.40 % and 2.76 -> 2.67 %, narrow 12.4 -> 5.8 % and 7.5 -> 4.6 %),
    so ``"always"`` suits noisy detections of objects whose size the prior knows.
+5. negative evidence (:mod:`fusion.negative_evidence`): a two-view object that projects into
+   ``min_unexplained_misses`` (default 2) other views with no detection covering its place there is
+   listed as unlocalized (two false detections that happen to fit).
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.

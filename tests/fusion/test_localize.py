@@ -185,6 +185,27 @@ def test_min_views_leaves_two_view_objects_unlocalized(scene_dir, tmp_path):
     assert main(_args(scene_dir, tmp_path / "o2", "--min-views", "1")) == 2
 
 
+def test_unexplained_misses_flag_drops_or_keeps_a_two_view_object(tmp_path, capsys):
+    """One object in 5 views, detected in only two: projected uncovered into 3 others, it is dropped by
+    default (with the reason in ellipsoids.json), kept with --unexplained-misses 0 or 4; -1 is an error."""
+    scene = make_scene(3, n_objects=1, n_views=5, width=320, height=240)
+    for name in list(scene.cameras)[2:]:
+        scene.ellipses[name] = np.zeros((0, 5))
+        scene.truth[name] = np.zeros(0, np.int64)
+    d = write_scene(scene, tmp_path / "scene", images="blank")
+    out = tmp_path / "out"
+    assert main(_args(d, out, gt=False)) == 0
+    doc = json.loads((out / "ellipsoids.json").read_text())
+    assert doc["ellipsoids"] == []
+    assert any("not detected where it projects in 3 others" in u["reason"] for u in doc["unlocalized"])
+    for n in ("0", "4"):
+        assert main(_args(d, tmp_path / f"o{n}", "--unexplained-misses", n, gt=False)) == 0
+        assert len(json.loads((tmp_path / f"o{n}" / "ellipsoids.json").read_text())["ellipsoids"]) == 1
+    capsys.readouterr()
+    assert main(_args(d, tmp_path / "bad", "--unexplained-misses", "-1", gt=False)) == 2
+    assert "--unexplained-misses" in capsys.readouterr().err
+
+
 def test_custom_rrd_path_and_refine_poses(scene_dir, tmp_path):
     out, rrd = tmp_path / "out", tmp_path / "rec" / "run.rrd"
     assert main(_args(scene_dir, out, "--rrd", str(rrd), "--refine-poses", "--no-sigma")) == 0

@@ -346,7 +346,8 @@ def run(args: argparse.Namespace) -> int:
     if args.min_views < 2:
         raise InputError("--min-views", None, None, f"must be at least 2, got {args.min_views}")
     if args.unexplained_misses < 0:
-        raise InputError("--unexplained-misses", None, None, f"must be 0 (never drop) or more, got {args.unexplained_misses}")
+        raise InputError("--unexplained-misses", None, None,
+                         f"must be 0 (never drop) or more, got {args.unexplained_misses}")
 
     # 1. validate every input before writing anything
     cameras = load_poses(args.poses, views_dir)

@@ -138,21 +138,17 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
 
 def _jsonable(obj: Any) -> Any:
     """``obj`` as plain JSON types (numpy arrays and scalars, tuples, paths, mapping keys as strings)."""
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
+    if isinstance(obj, (np.ndarray, np.generic, Path)):
+        return _json_default(obj)
     return obj
 
 
 def _json_default(obj: Any) -> Any:
-    """The encoder's hook for what JSON has no type for (the common cases of :func:`_jsonable`)."""
+    """The encoder's hook for what JSON has no type for: numpy arrays and scalars, paths, other mappings."""
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):

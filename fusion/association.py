@@ -135,11 +135,13 @@ class AssociationConfig:
     """The triangulation angle (degrees) at the scene of the partner views a view prefers for seeding."""
     verify: bool = True
     """Run the full-ellipsoid verification (step 6 of the module docstring)."""
-    seed_min_score: float = 0.4
-    """Detections scoring below this are weak: they join objects, never seed them. Chosen on the validation
-    scenes (data/val3d_128, data/val3d_512; shipped detector, localize's score threshold 0.3): 0.4 keeps
-    71 % of the fruit seen in >= 2 views with 1-2 false objects and association precision 0.905, where 0.5
-    keeps 64 % (1 false) and 0 (no weak detections) 72-73 % with 2-5 false and precision 0.89."""
+    seed_min_score: float = 0.2
+    """Detections scoring below this are weak: they join objects, never seed them. Chosen on the four
+    validation scene sets (data/val3d_{512,128}, seed 7, and data/val3d8_{512,128}, seed 8: 357 fruit seen
+    in all 3 views; localize's score threshold 0.1) for two detectors, the shipped soup of stages 8 and 9
+    and a candidate soup of stages 8-11 (results/val3d/seed_min_score/README.md): 0.2 finds 343 and 343 of
+    the 357 with 27 and 22 false objects, where 0.4 (the default before, chosen with an older detector and
+    calibration) found 326 and 331 with 19 and 15, and 0.25 / 0.3 find fewer with as many false objects."""
     seed_max_sigma_rel: float = 0.25
     """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
     weak_partner_seeds: bool = True

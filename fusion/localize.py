@@ -116,6 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop a two-view object that projects into N or more other views with no detection "
                         f"covering its place (likely two false detections; default {MIN_UNEXPLAINED_MISSES}, "
                         "0: never; fusion/negative_evidence.py)")
+    from .association import AssociationConfig
+
+    p.add_argument("--seed-min-score", type=score_fraction, default=AssociationConfig.seed_min_score,
+                   metavar="SCORE",
+                   help="detections scoring below this are weak: they may join an object but never found one with "
+                        f"another weak one (default {AssociationConfig.seed_min_score}, chosen on validation scenes "
+                        "for the shipped detector; fusion/association.py)")
     p.add_argument("--no-sigma", action="store_true",
                    help="ignore the detections' sigma (1 px for every ellipse parameter)")
     from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, shape_prior_arg
@@ -389,6 +396,7 @@ def _fuse_and_write(args: argparse.Namespace, cameras, images, detections, gt_re
     """Steps 2 and 3 of :func:`run`: fuse the detections, then write the output set (the recording and the
     size plot through ``worker`` when there is one)."""
     # 2. compute
+    from .association import AssociationConfig
     from .pipeline import localize_detections
     from .report import build_report, report_markdown
 
@@ -396,7 +404,9 @@ def _fuse_and_write(args: argparse.Namespace, cameras, images, detections, gt_re
         return localize_detections(cams, detections, min_views=args.min_views, use_sigma=not args.no_sigma,
                                    refine_poses=args.refine_poses, shape_prior=args.shape_prior,
                                    shape_prior_mode=args.shape_prior_mode,
-                                   min_unexplained_misses=args.unexplained_misses or None, progress=progress)
+                                   min_unexplained_misses=args.unexplained_misses or None,
+                                   association=AssociationConfig(seed_min_score=args.seed_min_score),
+                                   progress=progress)
 
     t0 = time.perf_counter()
     result = fuse(cameras)

@@ -59,6 +59,7 @@ from detector.coco_format import read_ellipse_coco_set
 from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections
 from eval.detector_eval import command_line, sha256_prefix
+from fusion.association import AssociationConfig
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
 from fusion.pipeline import localize_detections
 from fusion.report import ELONGATED_RATIO, _means, build_report
@@ -148,7 +149,7 @@ def gt_ellipse_detections(cameras, gt_records, seen: dict[int, set[str]]) -> dic
 
 
 def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: DetectionCache, weights: str | None,
-                     seen: dict[int, set[str]]) -> dict:
+                     seen: dict[int, set[str]], association: AssociationConfig | None = None) -> dict:
     """One setting as ``localize`` would run it; returns its report plus counts."""
     poses = setting / "poses.json"
     cameras = load_poses(poses, setting)
@@ -160,7 +161,8 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     else:
         dets = cache.get(weights, setting, cameras, lambda: read_images(setting, cameras, str(poses)))
     t0 = time.perf_counter()
-    result = localize_detections(cameras, dets, min_views=2, use_sigma=use_sigma, refine_poses=False)
+    result = localize_detections(cameras, dets, min_views=2, use_sigma=use_sigma, refine_poses=False,
+                                 association=association)
     seconds = time.perf_counter() - t0
     index = {r.id: i for i, r in enumerate(gt_records)}
     listed = ({n: [index[g] for g, views in seen.items() if n in views and g in index] for n in cameras}
@@ -278,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--score-thresh", type=float, default=DEFAULT_SCORE_THRESH,
                    help=f"fuse detections scoring at least this (default {DEFAULT_SCORE_THRESH}, as localize)")
+    p.add_argument("--seed-min-score", type=float, default=AssociationConfig.seed_min_score,
+                   help="detections scoring below this never found an object with another weak one "
+                        f"(default {AssociationConfig.seed_min_score}, as localize)")
     size = p.add_mutually_exclusive_group()
     size.add_argument("--scale", type=positive_float,
                       help="fixed working scale of the detector (model px per image px); default automatic")
@@ -302,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp = None
     cache_dir = Path(args.cache_dir) if args.cache_dir else Path(tmp := tempfile.mkdtemp(prefix="eval3d_dets_"))
     cache = DetectionCache(cache_dir, args.score_thresh, args.scale, args.fruit_px)
+    association = AssociationConfig(seed_min_score=args.seed_min_score)
     weights_of = {"ellipse_rcnn": args.weights, "baseline": args.baseline_weights, "gt": None}
     try:
         sets = {key: Path(getattr(args, key)) for key in ("scenes", "scenes10") if getattr(args, key)}
@@ -313,8 +319,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for label, key, source, use_sigma in rows_spec:
             t0 = time.perf_counter()
-            per = [evaluate_setting(s, source, use_sigma, cache, weights_of[source], seen[key].get(s.name, {}))
-                   for s in settings[key]]
+            per = [evaluate_setting(s, source, use_sigma, cache, weights_of[source], seen[key].get(s.name, {}),
+                                    association) for s in settings[key]]
             rows.append({"label": label, "scenes": str(sets[key]), "source": source, "use_sigma": use_sigma,
                          "weights": weights_of[source], "summary": summarise(per), "settings": per,
                          "wall_s": time.perf_counter() - t0})
@@ -328,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
-    doc = {"command": command_line(), "score_thresh": args.score_thresh, "scale": args.scale,
+    doc = {"command": command_line(), "score_thresh": args.score_thresh, "seed_min_score": args.seed_min_score,
+           "scale": args.scale,
            "fruit_px": args.fruit_px,
            "weights_sha256": {w: sha256_prefix(w) for w in (args.weights, args.baseline_weights) if w},
            "n_settings": len(settings["scenes"]),

@@ -206,6 +206,29 @@ def test_unexplained_misses_flag_drops_or_keeps_a_two_view_object(tmp_path, caps
     assert "--unexplained-misses" in capsys.readouterr().err
 
 
+def test_seed_min_score_flag_sets_which_detections_may_found_an_object(tmp_path, capsys):
+    """One object in two views, both detections scoring just under the default seed score: weak, so no object
+    by default (the reason names it); with --seed-min-score under their score they found it; 1.5 is an error."""
+    from fusion.association import AssociationConfig
+
+    scene = make_scene(5, n_objects=1, n_views=2, width=320, height=240)
+    d = write_scene(scene, tmp_path / "scene", images="blank")
+    score = AssociationConfig.seed_min_score - 0.05
+    doc = json.loads((d / "detections.json").read_text())
+    for view in doc["views"]:
+        for det in view["detections"]:
+            det["score"] = score
+    (d / "detections.json").write_text(json.dumps(doc))
+    assert main(_args(d, tmp_path / "default", gt=False)) == 0
+    out = json.loads((tmp_path / "default" / "ellipsoids.json").read_text())
+    assert out["ellipsoids"] == [] and any("never founds" in u["reason"] for u in out["unlocalized"])
+    assert main(_args(d, tmp_path / "low", "--seed-min-score", f"{score - 0.05:.3f}", gt=False)) == 0
+    assert len(json.loads((tmp_path / "low" / "ellipsoids.json").read_text())["ellipsoids"]) == 1
+    capsys.readouterr()
+    assert main(_args(d, tmp_path / "bad", "--seed-min-score", "1.5", gt=False)) == 2
+    assert "--seed-min-score" in capsys.readouterr().err
+
+
 def test_custom_rrd_path_and_refine_poses(scene_dir, tmp_path):
     out, rrd = tmp_path / "out", tmp_path / "rec" / "run.rrd"
     assert main(_args(scene_dir, out, "--rrd", str(rrd), "--refine-poses", "--no-sigma")) == 0

@@ -166,7 +166,7 @@ def test_weak_detections_join_but_never_found_an_object():
 def test_weak_flags_from_score_and_sigma():
     cfg = AssociationConfig()
     e = np.array([[10, 10, 8, 8, 0], [10, 10, 8, 8, 0], [10, 10, 8, 8, 0], [10, 10, 8, 8, 0]], float)
-    scores = np.array([0.9, 0.2, np.nan, 0.9])
+    scores = np.array([0.9, cfg.seed_min_score / 2, np.nan, 0.9])
     sig = np.full((4, 5), np.nan)
     sig[3] = [4.0, 4.0, 1, 1, 0.1]  # centre sigma 4 px > 0.25 x 8 px
     np.testing.assert_array_equal(weak_detections(scores, sig, e, cfg), [False, True, False, True])

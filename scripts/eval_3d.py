@@ -60,7 +60,7 @@ from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.association import AssociationConfig
-from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images
+from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images, score_fraction
 from fusion.pipeline import localize_detections
 from fusion.report import ELONGATED_RATIO, _means, build_report
 from quadric_slam.ellipsoid import project_ellipsoids
@@ -280,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--score-thresh", type=float, default=DEFAULT_SCORE_THRESH,
                    help=f"fuse detections scoring at least this (default {DEFAULT_SCORE_THRESH}, as localize)")
-    p.add_argument("--seed-min-score", type=float, default=AssociationConfig.seed_min_score,
+    p.add_argument("--seed-min-score", type=score_fraction, default=AssociationConfig.seed_min_score,
                    help="detections scoring below this never found an object with another weak one "
                         f"(default {AssociationConfig.seed_min_score}, as localize)")
     size = p.add_mutually_exclusive_group()

@@ -60,6 +60,7 @@ from quadric_slam.ellipse import dual_conic_to_ellipse
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.projection import dual_conic_of_spheres, image_parts, sphere_image_entries
 
+from .seed_score import SEED_MIN_SCORE
 from .verification import TrackVerifier, VerificationConfig
 
 
@@ -135,13 +136,9 @@ class AssociationConfig:
     """The triangulation angle (degrees) at the scene of the partner views a view prefers for seeding."""
     verify: bool = True
     """Run the full-ellipsoid verification (step 6 of the module docstring)."""
-    seed_min_score: float = 0.2
-    """Detections scoring below this are weak: they join objects, never seed them. Chosen on the four
-    validation scene sets (data/val3d_{512,128}, seed 7, and data/val3d8_{512,128}, seed 8: 357 fruit seen
-    in all 3 views; localize's score threshold 0.1) for two detectors, the shipped soup of stages 8 and 9
-    and a candidate soup of stages 8-11 (results/val3d/seed_min_score/README.md): 0.2 finds 343 and 343 of
-    the 357 with 27 and 22 false objects, where 0.4 (the default before, chosen with an older detector and
-    calibration) found 326 and 331 with 19 and 15, and 0.25 / 0.3 find fewer with as many false objects."""
+    seed_min_score: float = SEED_MIN_SCORE
+    """Detections scoring below this are weak: they join objects, never seed them (how the default was chosen:
+    :data:`fusion.seed_score.SEED_MIN_SCORE`)."""
     seed_max_sigma_rel: float = 0.25
     """Detections whose centre sigma exceeds this fraction of their mean radius ``sqrt(a b)`` are weak."""
     weak_partner_seeds: bool = True

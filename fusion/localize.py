@@ -58,6 +58,7 @@ from quadric_slam.scene_io import (
 )
 
 from .negative_evidence import MIN_UNEXPLAINED_MISSES
+from .seed_score import SEED_MIN_SCORE
 from .viewer import check_viewer, open_viewer
 
 DEFAULT_OUT = "localize_out"
@@ -116,13 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop a two-view object that projects into N or more other views with no detection "
                         f"covering its place (likely two false detections; default {MIN_UNEXPLAINED_MISSES}, "
                         "0: never; fusion/negative_evidence.py)")
-    from .association import AssociationConfig
-
-    p.add_argument("--seed-min-score", type=score_fraction, default=AssociationConfig.seed_min_score,
-                   metavar="SCORE",
+    p.add_argument("--seed-min-score", type=score_fraction, default=SEED_MIN_SCORE, metavar="SCORE",
                    help="detections scoring below this are weak: they may join an object but never found one with "
-                        f"another weak one (default {AssociationConfig.seed_min_score}, chosen on validation scenes "
-                        "for the shipped detector; fusion/association.py)")
+                        f"another weak one (default {SEED_MIN_SCORE}, chosen on validation scenes for the shipped "
+                        "detector; fusion/seed_score.py)")
     p.add_argument("--no-sigma", action="store_true",
                    help="ignore the detections' sigma (1 px for every ellipse parameter)")
     from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, shape_prior_arg

@@ -229,6 +229,22 @@ def test_seed_min_score_flag_sets_which_detections_may_found_an_object(tmp_path,
     assert "--seed-min-score" in capsys.readouterr().err
 
 
+def test_parser_does_not_load_gtsam():
+    """``localize --help`` and argument errors stay fast: building the parser imports no GTSAM, and its
+    --seed-min-score default is the association's."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from fusion.localize import build_parser; p = build_parser(); "
+            "assert 'gtsam' not in sys.modules, 'gtsam imported'; "
+            "print(p.get_default('seed_min_score'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[2])
+    from fusion.association import AssociationConfig
+
+    assert float(out.stdout.strip()) == AssociationConfig().seed_min_score
+
+
 def test_custom_rrd_path_and_refine_poses(scene_dir, tmp_path):
     out, rrd = tmp_path / "out", tmp_path / "rec" / "run.rrd"
     assert main(_args(scene_dir, out, "--rrd", str(rrd), "--refine-poses", "--no-sigma")) == 0

@@ -8,7 +8,9 @@ camera and with its image centre inside the image, is there either detected or h
 hides a fruit is mostly another fruit, which is detected in its place. A view is an **unexplained
 miss** of an object when the object's image centre lies in the image and no detection of that view
 covers its place: no detection's ellipse contains the object's image centre and no detection's centre
-lies inside the object's image.
+lies inside the object's image. A detection of another localized object that lies **wholly behind** the
+object in that view (its bounding sphere's near side beyond the object's far side) does not cover it:
+what is behind cannot hide it, and a real object in front of something detected would be seen itself.
 
 :func:`fusion.pipeline.localize_detections` drops a two-view object with at least
 ``MIN_UNEXPLAINED_MISSES`` of them. With a detector's recall ``r`` in clear view, a real object is
@@ -45,7 +47,9 @@ def _inside(points: np.ndarray, centers: np.ndarray, shapes: np.ndarray) -> np.n
 
 
 def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.ndarray,
-                       ellipses: Sequence[np.ndarray], seen_views: set[int] | Sequence[int]) -> np.ndarray:
+                       ellipses: Sequence[np.ndarray], seen_views: set[int] | Sequence[int],
+                       world_to_camera: np.ndarray | None = None,
+                       near_depths: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """Indices of the views (of ``projections``) that are unexplained misses of ``ellipsoid``.
 
     ``projections`` (V, 3, 4): every view's ``P``; ``sizes`` (V, 2): each image's ``(width, height)``,
@@ -54,6 +58,12 @@ def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.
     ellipsoid projects there (the validity rule of :mod:`quadric_slam.projection`), its image centre is
     inside the image (``0 <= x <= width - 1``, the same for ``y``) and no detection covers it (the module
     docstring).
+
+    ``world_to_camera`` (V, 4, 4) and ``near_depths`` (per view, ``(n_v,)``: the camera depth in metres of
+    the near side of the object each detection was assigned to, its centre depth less its largest radius;
+    NaN for detections of no object) apply the depth rule: a detection whose object's near side lies beyond
+    this ellipsoid's far side (centre depth plus largest radius) does not cover it. Without them every
+    covering detection counts.
     """
     image = project_dual_quadrics(np.asarray(projections, float), ellipsoid.dual_quadric())
     ctr, shape = image.center, image.shape
@@ -61,11 +71,17 @@ def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.
     candidate = (image.valid & (ctr[:, 0] >= 0) & (ctr[:, 1] >= 0)
                  & (ctr[:, 0] <= sizes[:, 0] - 1) & (ctr[:, 1] <= sizes[:, 1] - 1))
     candidate[list(seen_views)] = False
+    far_side = None
+    if world_to_camera is not None and near_depths is not None:
+        w2c = np.asarray(world_to_camera, float)
+        far_side = w2c[:, 2, :3] @ ellipsoid.center + w2c[:, 2, 3] + float(np.max(ellipsoid.radii))
     misses = []
     for v in np.flatnonzero(candidate):
         e = np.asarray(ellipses[v], float).reshape(-1, 5)
         if len(e):
             covered = _inside(ctr[v], e[:, :2], ellipse_shape_matrix(e)) | _inside(e[:, :2], ctr[v], shape[v])
+            if far_side is not None:
+                covered &= ~(np.asarray(near_depths[v], float) > far_side[v])  # NaN (no object) still covers
             if covered.any():
                 continue
         misses.append(int(v))

@@ -27,7 +27,8 @@
    so ``"always"`` suits noisy detections of objects whose size the prior knows.
 5. negative evidence (:mod:`fusion.negative_evidence`): a two-view object that projects into
    ``min_unexplained_misses`` (default 2) other views with no detection covering its place there is
-   listed as unlocalized (two false detections that happen to fit).
+   listed as unlocalized (two false detections that happen to fit). A detection of another object
+   (one that passed the steps above) lying wholly behind it in that view does not cover it.
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.
@@ -234,21 +235,31 @@ def localize_detections(
         refined_rms += rms_b
         if refine_poses:
             result.camera_to_world.update({k: np.asarray(v, float) for k, v in part.camera_to_world.items()})
+    rejection: list[str | None] = []
+    for k in range(len(kept)):
+        rms = float(refined_rms[k])
+        radii = np.sort(refined_e[k].radii)
+        if not np.isfinite(rms) or rms > MAX_ACCEPTED_RMS_PX:
+            rejection.append("refinement failed: the ellipsoid no longer projects into all its views")
+        elif radii[0] < radii[2] / max_aspect:
+            rejection.append(f"implausible shape: radii {radii[2]:.3g}/{radii[0]:.3g} m, more than {max_aspect:g}:1 "
+                             "(detections of different objects, or false detections, that happen to fit)")
+        else:
+            rejection.append(None)
+    near_depths = None
+    if min_unexplained_misses is not None:
+        near_depths = _near_depths(stack, [len(e) for e in ellipses], [assoc.tracks[ti] for ti in kept],
+                                   [e for e, why in zip(refined_e, rejection) if why is None],
+                                   [k for k, why in enumerate(rejection) if why is None])
     for k, ti in enumerate(kept):
         refs = [(names[v], d) for v, d in sorted(assoc.tracks[ti].items())]
         rms = float(refined_rms[k])
-        if not np.isfinite(rms) or rms > MAX_ACCEPTED_RMS_PX:
-            result.unlocalized.append(Unlocalized(
-                refs, "refinement failed: the ellipsoid no longer projects into all its views"))
-            continue
-        radii = np.sort(refined_e[k].radii)
-        if radii[0] < radii[2] / max_aspect:
-            result.unlocalized.append(Unlocalized(
-                refs, f"implausible shape: radii {radii[2]:.3g}/{radii[0]:.3g} m, more than {max_aspect:g}:1 "
-                      "(detections of different objects, or false detections, that happen to fit)"))
+        if rejection[k] is not None:
+            result.unlocalized.append(Unlocalized(refs, rejection[k]))
             continue
         if min_unexplained_misses is not None and len(refs) == 2:
-            missed = unexplained_misses(refined_e[k], stack.P, sizes, ellipses, set(assoc.tracks[ti]))
+            missed = unexplained_misses(refined_e[k], stack.P, sizes, ellipses, set(assoc.tracks[ti]),
+                                        stack.world_to_camera, near_depths)
             if len(missed) >= min_unexplained_misses:
                 result.unlocalized.append(Unlocalized(
                     refs, f"seen in 2 views, but not detected where it projects in {len(missed)} others "
@@ -263,6 +274,23 @@ def localize_detections(
     if n_un:
         result.warnings.append(f"{n_un} of {result.n_detections} detections could not be localized (see 'unlocalized')")
     return result
+
+
+def _near_depths(stack: CameraStack, n_detections: list[int], tracks: list[dict[int, int]],
+                 objects: list[Ellipsoid], which: list[int]) -> list[np.ndarray]:
+    """Per view, the camera depth (m) of the near side of the object each detection belongs to: the centre's
+    depth less the largest radius; NaN for detections of no object (``objects[i]`` is the ellipsoid of
+    ``tracks[which[i]]``). The depth rule of :func:`fusion.negative_evidence.unexplained_misses`."""
+    out = [np.full(n, np.nan) for n in n_detections]
+    if not objects:
+        return out
+    centers = np.stack([o.center for o in objects])
+    near = (np.einsum("vj,kj->vk", stack.world_to_camera[:, 2, :3], centers) + stack.world_to_camera[:, 2, 3:4]
+            - np.array([np.max(o.radii) for o in objects])[None, :])  # (V, K)
+    for i, k in enumerate(which):
+        for v, d in tracks[k].items():
+            out[v][d] = near[v, i]
+    return out
 
 
 def _first_pass_prior_flags(observations: list[list[EllipseObservation]], prior: ShapePrior | None,

@@ -221,6 +221,11 @@ def markdown(summaries: list[dict], sources: dict, command: str) -> str:
                      f"{s['association_recall']:.4f} | {_f(s['mean_position_error_mm'], '.4f')} | "
                      f"{_f(s['mean_size_error_percent'], '.4f')} | "
                      f"{_f(s['mean_rotation_error_deg'], '.4f')} | {s['seconds_per_scene']:.2f} |")
+    multi = [s for s in summaries if len(s.get("seeds", [])) > 1]
+    if multi:
+        lines += ["", "Scenes count every draw: " + "; ".join(
+            f"{s['set']}: seeds {s['seeds'][0]}-{s['seeds'][-1]}, false objects per draw "
+            f"{', '.join(map(str, s['false_objects_by_seed']))}" for s in multi) + "."]
     lines += ["", "Rotation: mean over objects whose GT radii are not all within 5 % "
               "(spheres left out; counts in the JSON). "
               "Position/size/rotation errors are means over matched objects "
@@ -250,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--synthetic", action="store_true", help="use only the scene factory")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=1,
+                   help="run each noisy set with this many draws of the simulated detections (seeds SEED, SEED+1, ...) "
+                        "and sum over them; exact sets are drawn once (default 1)")
     p.add_argument("--out", default=str(ROOT / "results" / "fusion_eval"))
     p.add_argument("--narrow-scenes", type=int, default=12, help="scenes per narrow-baseline set (0: none)")
     p.add_argument("--shape-prior-mode", choices=("auto", "always", "off"), default="auto",
@@ -288,12 +296,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         prefixes = [x.strip() for x in args.only.split(",") if x.strip()]
         plans = [pl for pl in plans if any(pl[0].startswith(x) for x in prefixes)]
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
     summaries = []
+    prior = {"shape_prior": None} if args.shape_prior_mode == "off" else {"shape_prior_mode": args.shape_prior_mode}
     for name, scenes, noise in plans:
-        rng = np.random.default_rng(args.seed)  # the same simulated detections for a set and its "same, ..." variant
-        prior = {"shape_prior": None} if args.shape_prior_mode == "off" else {"shape_prior_mode": args.shape_prior_mode}
-        runs = [run_scene(c, g, k, ids, rng, prior=prior, **noise) for _, c, g, k, ids in scenes()]
+        seeds = range(args.seed, args.seed + (args.seeds if noise else 1))
+        runs, false_by_seed = [], []
+        for seed in seeds:
+            rng = np.random.default_rng(seed)  # the same simulated detections for a set and its "same, ..." variant
+            part = [run_scene(c, g, k, ids, rng, prior=prior, **noise) for _, c, g, k, ids in scenes()]
+            false_by_seed.append(sum(len(r["report"]["false_objects"]) for r in part))
+            runs += part
         s = summarise(name, runs)
+        s["seeds"] = list(seeds)
+        s["false_objects_by_seed"] = false_by_seed
         summaries.append(s)
         print(f"{name}: found {s['found_of_seen_in_all']}/{s['seen_in_all_views']} "
               f"(>=3 views {s['found_of_seen_in_3']}/{s['seen_in_3']}), "

@@ -7,7 +7,7 @@ from eval.fusion_scenes import make_scene
 from fusion.initialization import CameraStack
 from fusion.negative_evidence import MIN_UNEXPLAINED_MISSES, unexplained_misses
 from fusion.pipeline import localize_detections
-from quadric_slam.ellipsoid import Ellipsoid
+from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
 from quadric_slam.scene_io import Detection
 
 
@@ -69,3 +69,57 @@ def test_pipeline_drops_a_two_view_object_missed_in_clear_view_and_keeps_others(
     # three views: never doubted here (the track verification tests them)
     three = {n: dets[n] for n in names[:3]}
     assert len(localize_detections(scene.cameras, three).objects) == 1
+
+
+def test_a_detection_of_an_object_wholly_behind_does_not_explain_a_miss():
+    scene, names = _one_object_scene()
+    cams = [scene.cameras[n] for n in names]
+    stack = CameraStack.of(cams)
+    sizes = np.array([[c.width, c.height] for c in cams], float)
+    obj = scene.ellipsoids[0]
+    exact = [scene.ellipses[n] for n in names]
+    cover = [exact[0], exact[1]] + [e.copy() for e in exact[2:]]  # a detection in the object's place everywhere
+    depth = stack.depths(obj.center)
+    r = float(np.max(obj.radii))
+    # the covering detections belong to no object, or to one in front: they explain every view
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1})) == 0
+    unowned = [np.full(len(e), np.nan) for e in cover]
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, unowned)) == 0
+    in_front = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, in_front)) == 0
+    # touching (near side within the object's far side): may still hide it
+    touching = [np.full(len(e), d + 0.5 * r) for e, d in zip(cover, depth)]
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, touching)) == 0
+    # wholly behind in views 2 and 4 only: those two become misses
+    behind = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
+    behind[2][:] = depth[2] + 3 * r
+    behind[4][:] = depth[4] + 3 * r
+    np.testing.assert_array_equal(
+        unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, behind), [2, 4])
+
+
+def test_pipeline_drops_a_two_view_object_in_front_of_fruit_detected_where_it_should_be_seen():
+    # one object seen in 5 views over a 30 degree cone; a smaller one detected in only two of them lies wholly
+    # in front of it, toward the cameras, so in the other three views it projects onto the first one's image
+    scene = make_scene(3, n_objects=1, n_views=5, width=320, height=240, cone_deg=30.0)
+    names = list(scene.cameras)
+    assert all(len(scene.ellipses[n]) == 1 for n in names)
+    back = scene.ellipsoids[0]
+    cams = [scene.cameras[n] for n in names]
+    toward = np.mean([c.center for c in cams], axis=0) - back.center
+    r = float(np.max(back.radii))
+    front = Ellipsoid(back.center + 3.0 * r * toward / np.linalg.norm(toward), 0.5 * back.radii, back.rotation)
+    dets = {n: [Detection(ellipse=scene.ellipses[n][0])] for n in names}
+    for n in names[:2]:
+        dets[n].append(Detection(ellipse=project_ellipsoids([front], scene.cameras[n])[0]))
+    stack = CameraStack.of(cams)
+    sizes = np.array([[c.width, c.height] for c in cams], float)
+    ellipses = [np.array([d.ellipse for d in dets[n]]) for n in names]
+    # the back object's detection covers the front one's place in views 2-4 (the rule without depths keeps it) ...
+    assert len(unexplained_misses(front, stack.P, sizes, ellipses, {0, 1})) == 0
+    res = localize_detections(scene.cameras, dets)
+    # ... but it lies wholly behind, so the front object is dropped and the back one kept
+    assert len(res.objects) == 1 and len(res.objects[0].views) == 5
+    assert any(u.reason.startswith("seen in 2 views, but not detected where it projects in 3 others")
+               for u in res.unlocalized)
+    assert len(localize_detections(scene.cameras, dets, min_unexplained_misses=None).objects) == 2

@@ -11,19 +11,19 @@ from quadric_slam.ellipsoid import Ellipsoid, project_ellipsoids
 from quadric_slam.scene_io import Detection
 
 
-def _one_object_scene(n_views: int = 5):
-    scene = make_scene(3, n_objects=1, n_views=n_views, width=320, height=240)
+def _one_object_scene(n_views: int = 5, cone_deg: float | None = None):
+    """A one-object scene, its image names, camera stack and image sizes (every view sees the object)."""
+    scene = make_scene(3, n_objects=1, n_views=n_views, width=320, height=240, cone_deg=cone_deg)
     names = list(scene.cameras)
     # every view sees the object (its centre is inside each image), as an exact ellipse
     assert all(len(scene.ellipses[n]) == 1 for n in names)
-    return scene, names
+    cams = [scene.cameras[n] for n in names]
+    return scene, names, CameraStack.of(cams), np.array([[c.width, c.height] for c in cams], float)
 
 
 def test_unexplained_misses_counts_uncovered_views_only():
-    scene, names = _one_object_scene()
+    scene, names, stack, sizes = _one_object_scene()
     cams = [scene.cameras[n] for n in names]
-    stack = CameraStack.of(cams)
-    sizes = np.array([[c.width, c.height] for c in cams], float)
     obj = scene.ellipsoids[0]
     exact = [scene.ellipses[n] for n in names]
     # detected everywhere: nothing missing
@@ -52,7 +52,7 @@ def test_unexplained_misses_counts_uncovered_views_only():
 
 
 def test_pipeline_drops_a_two_view_object_missed_in_clear_view_and_keeps_others():
-    scene, names = _one_object_scene()
+    scene, names, _, _ = _one_object_scene()
     dets = {n: [Detection(ellipse=scene.ellipses[n][0])] for n in names}
     two = {names[0]: dets[names[0]], names[1]: dets[names[1]]}
     res = localize_detections(scene.cameras, two)
@@ -72,10 +72,7 @@ def test_pipeline_drops_a_two_view_object_missed_in_clear_view_and_keeps_others(
 
 
 def test_a_detection_of_an_object_wholly_behind_does_not_explain_a_miss():
-    scene, names = _one_object_scene()
-    cams = [scene.cameras[n] for n in names]
-    stack = CameraStack.of(cams)
-    sizes = np.array([[c.width, c.height] for c in cams], float)
+    scene, names, stack, sizes = _one_object_scene()
     obj = scene.ellipsoids[0]
     exact = [scene.ellipses[n] for n in names]
     cover = [exact[0], exact[1]] + [e.copy() for e in exact[2:]]  # a detection in the object's place everywhere
@@ -101,19 +98,14 @@ def test_a_detection_of_an_object_wholly_behind_does_not_explain_a_miss():
 def test_pipeline_drops_a_two_view_object_in_front_of_fruit_detected_where_it_should_be_seen():
     # one object seen in 5 views over a 30 degree cone; a smaller one detected in only two of them lies wholly
     # in front of it, toward the cameras, so in the other three views it projects onto the first one's image
-    scene = make_scene(3, n_objects=1, n_views=5, width=320, height=240, cone_deg=30.0)
-    names = list(scene.cameras)
-    assert all(len(scene.ellipses[n]) == 1 for n in names)
+    scene, names, stack, sizes = _one_object_scene(cone_deg=30.0)
     back = scene.ellipsoids[0]
-    cams = [scene.cameras[n] for n in names]
-    toward = np.mean([c.center for c in cams], axis=0) - back.center
+    toward = np.mean(stack.centers, axis=0) - back.center
     r = float(np.max(back.radii))
     front = Ellipsoid(back.center + 3.0 * r * toward / np.linalg.norm(toward), 0.5 * back.radii, back.rotation)
     dets = {n: [Detection(ellipse=scene.ellipses[n][0])] for n in names}
     for n in names[:2]:
         dets[n].append(Detection(ellipse=project_ellipsoids([front], scene.cameras[n])[0]))
-    stack = CameraStack.of(cams)
-    sizes = np.array([[c.width, c.height] for c in cams], float)
     ellipses = [np.array([d.ellipse for d in dets[n]]) for n in names]
     # the back object's detection covers the front one's place in views 2-4 (the rule without depths keeps it) ...
     assert len(unexplained_misses(front, stack.P, sizes, ellipses, {0, 1})) == 0

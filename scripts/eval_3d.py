@@ -49,6 +49,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -149,8 +150,12 @@ def gt_ellipse_detections(cameras, gt_records, seen: dict[int, set[str]]) -> dic
 
 
 def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: DetectionCache, weights: str | None,
-                     seen: dict[int, set[str]], association: AssociationConfig | None = None) -> dict:
-    """One setting as ``localize`` would run it; returns its report plus counts."""
+                     seen: dict[int, set[str]], association: AssociationConfig | None = None,
+                     transform: Callable[[dict, dict, list], dict] | None = None) -> dict:
+    """One setting as ``localize`` would run it; returns its report plus counts.
+
+    ``transform(detections, cameras, gt_records) -> detections`` (a diagnostic hook, e.g.
+    ``scripts/diagnose_long_axis.py``) edits the detections before the fusion."""
     poses = setting / "poses.json"
     cameras = load_poses(poses, setting)
     gt_path = setting / "gt.json"
@@ -160,6 +165,8 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
         dets = gt_ellipse_detections(cameras, gt_records, seen)
     else:
         dets = cache.get(weights, setting, cameras, lambda: read_images(setting, cameras, str(poses)))
+    if transform is not None:
+        dets = transform(dets, cameras, gt_records)
     t0 = time.perf_counter()
     result = localize_detections(cameras, dets, min_views=2, use_sigma=use_sigma, refine_poses=False,
                                  association=association)

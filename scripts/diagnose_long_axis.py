@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", required=True, help="3-view scene sets (validation ones)")
     p.add_argument("--cache-dir", required=True, help="eval_3d's detection cache (filled when empty)")
     p.add_argument("--theta-noise-deg", type=float, nargs="*", default=[5.0, 10.0, 15.0])
-    p.add_argument("--ratio-exponent", type=float, nargs="*", default=[0.9, 0.8])
+    p.add_argument("--ratio-exponent", type=float, nargs="*", default=[0.9, 0.7])
     p.add_argument("--out", required=True, help="output stem: OUT.json and OUT.md")
     args = p.parse_args(argv)
     cache = DetectionCache(Path(args.cache_dir), DEFAULT_SCORE_THRESH, None, None)

@@ -3,7 +3,11 @@
 Usage::
 
     .venv/bin/python scripts/eval_fusion.py [--data data/fruit] [--scenes 10] [--narrow-scenes 12]
-        [--shape-prior-mode auto|always|off] [--only PREFIXES] [--out results/fusion_eval]
+        [--shape-prior-mode auto|always|off] [--only PREFIXES] [--seed 0] [--seeds 1] [--out results/fusion_eval]
+
+``--seeds N`` reruns each noisy set with N draws of the simulated detections (seeds ``SEED`` to
+``SEED + N - 1``) and sums over them: one draw of 10 scenes has only a handful of false objects, so a
+difference of one between two codes is noise. The JSON lists the false objects of each draw.
 
 (a) **Exact ellipses, 3 views**: for each scene of ``DATA/scenes3d_3view/setting_XX``
     (the fruit renderer's poses and ground truth), the detections are the exact
@@ -266,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default=None,
                    help="comma-separated set-name prefixes to run, e.g. '(n' for the narrow sets only (default: all)")
     args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
     data = Path(args.data)
     noisy = dict(noise_px=1.0, miss_rate=0.1, false_rate=0.1)
     plans = []
@@ -296,8 +302,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         prefixes = [x.strip() for x in args.only.split(",") if x.strip()]
         plans = [pl for pl in plans if any(pl[0].startswith(x) for x in prefixes)]
-    if args.seeds < 1:
-        p.error(f"--seeds must be at least 1, got {args.seeds}")
     summaries = []
     prior = {"shape_prior": None} if args.shape_prior_mode == "off" else {"shape_prior_mode": args.shape_prior_mode}
     for name, scenes, noise in plans:

@@ -115,8 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="objects seen in fewer views are not localized (default 2, at least 2)")
     p.add_argument("--unexplained-misses", type=int, default=MIN_UNEXPLAINED_MISSES, metavar="N",
                    help="drop a two-view object that projects into N or more other views with no detection "
-                        f"covering its place (likely two false detections; default {MIN_UNEXPLAINED_MISSES}, "
-                        "0: never; fusion/negative_evidence.py)")
+                        "covering its place (a detection of an object wholly behind it does not count; likely two "
+                        f"false detections; default {MIN_UNEXPLAINED_MISSES}, 0: never; fusion/negative_evidence.py)")
     p.add_argument("--seed-min-score", type=score_fraction, default=SEED_MIN_SCORE, metavar="SCORE",
                    help="detections scoring below this are weak: they may join an object but never found one with "
                         f"another weak one (default {SEED_MIN_SCORE}, chosen on validation scenes for the shipped "

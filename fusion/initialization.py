@@ -140,8 +140,10 @@ class CameraStack:
         return len(self.K)
 
     def depths(self, points: np.ndarray) -> np.ndarray:
-        """Camera depth ``z`` (N,) of one world point (3,) in each camera."""
-        return self.world_to_camera[:, 2, :3] @ np.asarray(points, float) + self.world_to_camera[:, 2, 3]
+        """Camera depth ``z`` in each camera of one world point (3,): (N,); or of K points (K, 3): (N, K)."""
+        p = np.asarray(points, float)
+        z = np.moveaxis(np.tensordot(p, self.world_to_camera[:, 2, :3], axes=([-1], [1])), -1, 0)
+        return z + self.world_to_camera[:, 2, 3].reshape(-1, *([1] * (p.ndim - 1)))
 
 
 def _viewing_rays(cams: CameraStack, ellipses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

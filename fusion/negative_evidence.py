@@ -34,6 +34,8 @@ from quadric_slam.ellipse import ellipse_shape_matrix
 from quadric_slam.ellipsoid import Ellipsoid
 from quadric_slam.projection import project_dual_quadrics
 
+from .initialization import CameraStack
+
 MIN_UNEXPLAINED_MISSES = 2  # a two-view object with this many unexplained misses is dropped
 
 
@@ -48,7 +50,7 @@ def _inside(points: np.ndarray, centers: np.ndarray, shapes: np.ndarray) -> np.n
 
 def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.ndarray,
                        ellipses: Sequence[np.ndarray], seen_views: set[int] | Sequence[int],
-                       world_to_camera: np.ndarray | None = None,
+                       camera_stack: CameraStack | None = None,
                        near_depths: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """Indices of the views (of ``projections``) that are unexplained misses of ``ellipsoid``.
 
@@ -59,7 +61,7 @@ def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.
     inside the image (``0 <= x <= width - 1``, the same for ``y``) and no detection covers it (the module
     docstring).
 
-    ``world_to_camera`` (V, 4, 4) and ``near_depths`` (per view, ``(n_v,)``: the camera depth in metres of
+    ``camera_stack`` (the same V views) and ``near_depths`` (per view, ``(n_v,)``: the camera depth in metres of
     the near side of the object each detection was assigned to, its centre depth less its largest radius;
     NaN for detections of no object) apply the depth rule: a detection whose object's near side lies beyond
     this ellipsoid's far side (centre depth plus largest radius) does not cover it. Without them every
@@ -72,9 +74,8 @@ def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.
                  & (ctr[:, 0] <= sizes[:, 0] - 1) & (ctr[:, 1] <= sizes[:, 1] - 1))
     candidate[list(seen_views)] = False
     far_side = None
-    if world_to_camera is not None and near_depths is not None:
-        w2c = np.asarray(world_to_camera, float)
-        far_side = w2c[:, 2, :3] @ ellipsoid.center + w2c[:, 2, 3] + float(np.max(ellipsoid.radii))
+    if camera_stack is not None and near_depths is not None:
+        far_side = camera_stack.depths(ellipsoid.center) + float(np.max(ellipsoid.radii))
     misses = []
     for v in np.flatnonzero(candidate):
         e = np.asarray(ellipses[v], float).reshape(-1, 5)

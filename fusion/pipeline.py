@@ -259,7 +259,7 @@ def localize_detections(
             continue
         if min_unexplained_misses is not None and len(refs) == 2:
             missed = unexplained_misses(refined_e[k], stack.P, sizes, ellipses, set(assoc.tracks[ti]),
-                                        stack.world_to_camera, near_depths)
+                                        stack, near_depths)
             if len(missed) >= min_unexplained_misses:
                 result.unlocalized.append(Unlocalized(
                     refs, f"seen in 2 views, but not detected where it projects in {len(missed)} others "
@@ -284,9 +284,7 @@ def _near_depths(stack: CameraStack, n_detections: list[int], tracks: list[dict[
     out = [np.full(n, np.nan) for n in n_detections]
     if not objects:
         return out
-    centers = np.stack([o.center for o in objects])
-    near = (np.einsum("vj,kj->vk", stack.world_to_camera[:, 2, :3], centers) + stack.world_to_camera[:, 2, 3:4]
-            - np.array([np.max(o.radii) for o in objects])[None, :])  # (V, K)
+    near = stack.depths(np.stack([o.center for o in objects])) - np.array([np.max(o.radii) for o in objects])  # (V, K)
     for i, k in enumerate(which):
         for v, d in tracks[k].items():
             out[v][d] = near[v, i]

@@ -6,7 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from eval.fusion_scenes import make_scene
 from fusion.initialization import (
+    CameraStack,
     initialize_ellipsoid,
     MAX_LINEAR_ASPECT,
     initialize_ellipsoid_detailed,
@@ -169,3 +171,17 @@ def test_triangulate_rays_meets_at_the_common_point():
     d = p - origins
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     np.testing.assert_allclose(triangulate_rays(origins, d), p, atol=1e-12)
+
+
+def test_camera_stack_depths_of_one_point_and_of_many_agree_with_the_poses():
+    scene = make_scene(2, n_objects=4, n_views=3)
+    cams = list(scene.cameras.values())
+    stack = CameraStack.of(cams)
+    points = np.stack([e.center for e in scene.ellipsoids])
+    many = stack.depths(points)
+    assert many.shape == (3, 4)
+    for k, x in enumerate(points):
+        np.testing.assert_allclose(stack.depths(x), many[:, k])
+        # z of the point in each camera frame: world_to_camera = inverse of camera_to_world
+        z = [np.linalg.inv(c.camera_to_world)[2] @ np.append(x, 1.0) for c in cams]
+        np.testing.assert_allclose(many[:, k], z, atol=1e-12)

@@ -81,18 +81,18 @@ def test_a_detection_of_an_object_wholly_behind_does_not_explain_a_miss():
     # the covering detections belong to no object, or to one in front: they explain every view
     assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1})) == 0
     unowned = [np.full(len(e), np.nan) for e in cover]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, unowned)) == 0
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, unowned)) == 0
     in_front = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, in_front)) == 0
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, in_front)) == 0
     # touching (near side within the object's far side): may still hide it
     touching = [np.full(len(e), d + 0.5 * r) for e, d in zip(cover, depth)]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, touching)) == 0
+    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, touching)) == 0
     # wholly behind in views 2 and 4 only: those two become misses
     behind = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
     behind[2][:] = depth[2] + 3 * r
     behind[4][:] = depth[4] + 3 * r
     np.testing.assert_array_equal(
-        unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack.world_to_camera, behind), [2, 4])
+        unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, behind), [2, 4])
 
 
 def test_pipeline_drops_a_two_view_object_in_front_of_fruit_detected_where_it_should_be_seen():

@@ -48,34 +48,31 @@ def _inside(points: np.ndarray, centers: np.ndarray, shapes: np.ndarray) -> np.n
     return q <= det
 
 
-def unexplained_misses(ellipsoid: Ellipsoid, projections: np.ndarray, sizes: np.ndarray,
+def unexplained_misses(ellipsoid: Ellipsoid, cameras: CameraStack, sizes: np.ndarray,
                        ellipses: Sequence[np.ndarray], seen_views: set[int] | Sequence[int],
-                       camera_stack: CameraStack | None = None,
                        near_depths: Sequence[np.ndarray] | None = None) -> np.ndarray:
-    """Indices of the views (of ``projections``) that are unexplained misses of ``ellipsoid``.
+    """Indices of the views (of ``cameras``) that are unexplained misses of ``ellipsoid``.
 
-    ``projections`` (V, 3, 4): every view's ``P``; ``sizes`` (V, 2): each image's ``(width, height)``,
+    ``cameras``: every view's camera (V of them); ``sizes`` (V, 2): each image's ``(width, height)``,
     pixels; ``ellipses``: each view's detections ``(n_v, 5)`` ``(cx, cy, a, b, theta)``, pixels, radians;
     ``seen_views``: the views whose detections make the object (never counted). A view counts when the
     ellipsoid projects there (the validity rule of :mod:`quadric_slam.projection`), its image centre is
     inside the image (``0 <= x <= width - 1``, the same for ``y``) and no detection covers it (the module
     docstring).
 
-    ``camera_stack`` (the same V views) and ``near_depths`` (per view, ``(n_v,)``: the camera depth in metres of
-    the near side of the object each detection was assigned to, its centre depth less its largest radius;
-    NaN for detections of no object) apply the depth rule: a detection whose object's near side lies beyond
+    ``near_depths`` (per view, ``(n_v,)``: the camera depth in metres of the near side of the object each
+    detection was assigned to, its centre depth less its largest radius; NaN for detections of no object)
+    applies the depth rule: a detection whose object's near side lies beyond
     this ellipsoid's far side (centre depth plus largest radius) does not cover it. Without them every
-    covering detection counts.
+    covering detection counts (``CameraStack.of`` builds ``cameras``).
     """
-    image = project_dual_quadrics(np.asarray(projections, float), ellipsoid.dual_quadric())
+    image = project_dual_quadrics(cameras.P, ellipsoid.dual_quadric())
     ctr, shape = image.center, image.shape
     sizes = np.asarray(sizes, float)
     candidate = (image.valid & (ctr[:, 0] >= 0) & (ctr[:, 1] >= 0)
                  & (ctr[:, 0] <= sizes[:, 0] - 1) & (ctr[:, 1] <= sizes[:, 1] - 1))
     candidate[list(seen_views)] = False
-    far_side = None
-    if camera_stack is not None and near_depths is not None:
-        far_side = camera_stack.depths(ellipsoid.center) + float(np.max(ellipsoid.radii))
+    far_side = None if near_depths is None else cameras.depths(ellipsoid.center) + float(np.max(ellipsoid.radii))
     misses = []
     for v in np.flatnonzero(candidate):
         e = np.asarray(ellipses[v], float).reshape(-1, 5)

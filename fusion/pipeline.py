@@ -258,8 +258,7 @@ def localize_detections(
             result.unlocalized.append(Unlocalized(refs, rejection[k]))
             continue
         if min_unexplained_misses is not None and len(refs) == 2:
-            missed = unexplained_misses(refined_e[k], stack.P, sizes, ellipses, set(assoc.tracks[ti]),
-                                        stack, near_depths)
+            missed = unexplained_misses(refined_e[k], stack, sizes, ellipses, set(assoc.tracks[ti]), near_depths)
             if len(missed) >= min_unexplained_misses:
                 result.unlocalized.append(Unlocalized(
                     refs, f"seen in 2 views, but not detected where it projects in {len(missed)} others "

@@ -27,28 +27,28 @@ def test_unexplained_misses_counts_uncovered_views_only():
     obj = scene.ellipsoids[0]
     exact = [scene.ellipses[n] for n in names]
     # detected everywhere: nothing missing
-    assert len(unexplained_misses(obj, stack.P, sizes, exact, {0, 1})) == 0
+    assert len(unexplained_misses(obj, stack, sizes, exact, {0, 1})) == 0
     # nothing detected in views 2-4: three misses, the two seen views never counted
     empty = [exact[0], exact[1]] + [np.zeros((0, 5))] * 3
-    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, empty, {0, 1}), [2, 3, 4])
+    np.testing.assert_array_equal(unexplained_misses(obj, stack, sizes, empty, {0, 1}), [2, 3, 4])
     # a larger detection covering the object's place in view 2 (an occluder) explains that view
     cover = exact[2].copy()
     cover[:, 0] += 0.6 * cover[:, 2]
     cover[:, 2:4] *= 2.0
-    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover] + empty[3:],
+    np.testing.assert_array_equal(unexplained_misses(obj, stack, sizes, [exact[0], exact[1], cover] + empty[3:],
                                                      {0, 1}), [3, 4])
     # a small detection whose centre lies inside the object's image explains it too
     small = exact[3].copy()
     small[:, 2:4] *= 0.2
-    np.testing.assert_array_equal(unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover, small, empty[4]],
+    np.testing.assert_array_equal(unexplained_misses(obj, stack, sizes, [exact[0], exact[1], cover, small, empty[4]],
                                                      {0, 1}), [4])
     # a detection elsewhere in the image does not
     far = exact[4].copy()
     far[:, 0] = (far[:, 0] + 150.0) % 320.0
-    assert 4 in unexplained_misses(obj, stack.P, sizes, [exact[0], exact[1], cover, small, far], {0, 1})
+    assert 4 in unexplained_misses(obj, stack, sizes, [exact[0], exact[1], cover, small, far], {0, 1})
     # an object behind a camera, or whose image centre is outside the image, is not a miss there
     behind = Ellipsoid(cams[4].center - 0.5 * (obj.center - cams[4].center), obj.radii, obj.rotation)
-    assert 4 not in unexplained_misses(behind, stack.P, sizes, empty, {0, 1})
+    assert 4 not in unexplained_misses(behind, stack, sizes, empty, {0, 1})
 
 
 def test_pipeline_drops_a_two_view_object_missed_in_clear_view_and_keeps_others():
@@ -79,20 +79,20 @@ def test_a_detection_of_an_object_wholly_behind_does_not_explain_a_miss():
     depth = stack.depths(obj.center)
     r = float(np.max(obj.radii))
     # the covering detections belong to no object, or to one in front: they explain every view
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1})) == 0
+    assert len(unexplained_misses(obj, stack, sizes, cover, {0, 1})) == 0
     unowned = [np.full(len(e), np.nan) for e in cover]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, unowned)) == 0
+    assert len(unexplained_misses(obj, stack, sizes, cover, {0, 1}, unowned)) == 0
     in_front = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, in_front)) == 0
+    assert len(unexplained_misses(obj, stack, sizes, cover, {0, 1}, in_front)) == 0
     # touching (near side within the object's far side): may still hide it
     touching = [np.full(len(e), d + 0.5 * r) for e, d in zip(cover, depth)]
-    assert len(unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, touching)) == 0
+    assert len(unexplained_misses(obj, stack, sizes, cover, {0, 1}, touching)) == 0
     # wholly behind in views 2 and 4 only: those two become misses
     behind = [np.full(len(e), d - 5 * r) for e, d in zip(cover, depth)]
     behind[2][:] = depth[2] + 3 * r
     behind[4][:] = depth[4] + 3 * r
     np.testing.assert_array_equal(
-        unexplained_misses(obj, stack.P, sizes, cover, {0, 1}, stack, behind), [2, 4])
+        unexplained_misses(obj, stack, sizes, cover, {0, 1}, behind), [2, 4])
 
 
 def test_pipeline_drops_a_two_view_object_in_front_of_fruit_detected_where_it_should_be_seen():
@@ -108,7 +108,7 @@ def test_pipeline_drops_a_two_view_object_in_front_of_fruit_detected_where_it_sh
         dets[n].append(Detection(ellipse=project_ellipsoids([front], scene.cameras[n])[0]))
     ellipses = [np.array([d.ellipse for d in dets[n]]) for n in names]
     # the back object's detection covers the front one's place in views 2-4 (the rule without depths keeps it) ...
-    assert len(unexplained_misses(front, stack.P, sizes, ellipses, {0, 1})) == 0
+    assert len(unexplained_misses(front, stack, sizes, ellipses, {0, 1})) == 0
     res = localize_detections(scene.cameras, dets)
     # ... but it lies wholly behind, so the front object is dropped and the back one kept
     assert len(res.objects) == 1 and len(res.objects[0].views) == 5

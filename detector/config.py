@@ -122,6 +122,11 @@ class ModelConfig:
     visibility_scale: bool = True
     ellipse_loss_weight: float = 1.0
     occlusion_loss_weight: float = 1.0
+    # beyond the paper: a second readout of the angle from f_e, the doubled-angle vector
+    # (cos 2Theta, sin 2Theta), with no wrap at +-pi/2; when present its angle replaces pi * delta_Theta
+    # in the decoded ellipse (detector.heads.EllipseHead, detector.angle_vector)
+    angle_vector_head: bool = False
+    angle_vector_loss_weight: float = 1.0
     # inference
     # score = sigmoid(z - score_logit_shift), z the classifier's object-vs-background logit margin:
     # a calibration fitted after training (eval.score_calibration) so that 0.5 is the F1-best

@@ -100,13 +100,14 @@ class EllipseHead(nn.Module):
     """The ellipse stage on the refined (zero-padded) RoIs over Q.
 
     forward(f14, f7) -> dict with ``class_logits`` (N, num_classes), ``offsets`` (N, 6) (Eq. 7
-    order dx, dy, da, db, ds, dTheta), ``laplace_scales`` (N, 6) when ``predict_sigma`` and
+    order dx, dy, da, db, ds, dTheta), ``laplace_scales`` (N, 6) when ``predict_sigma``,
+    ``angle_vector`` (N, 2) (cos 2Theta, sin 2Theta) when ``angle_vector_head`` and
     ``mask_logits`` (N, 14, 14) when ``occlusion_head``. f_r is the refined 7x7 feature map.
     """
 
     def __init__(self, channels: int, representation_size: int, roi_size: int, num_classes: int, *,
                  occlusion_head: bool, attention: bool, concat_ellipse_features: bool, deepparts_patterns: int,
-                 predict_sigma: bool):
+                 predict_sigma: bool, angle_vector_head: bool = False):
         """``channels``: FPN channels C of f_r; ``representation_size``: width of f_e and f_c;
         ``roi_size``: side of the small (7x7) RoI f_r; the switches as :class:`detector.config.ModelConfig`."""
         super().__init__()
@@ -120,6 +121,8 @@ class EllipseHead(nn.Module):
         self.ellipse_mlp = nn.Sequential(linear_bn_relu(latent, rep), linear_bn_relu(rep, rep))
         self.offsets = nn.Linear(rep, 6)
         self.log_scales = nn.Linear(rep, 6) if predict_sigma else None
+        # the doubled-angle vector v = (cos 2Theta, sin 2Theta) from f_e (beyond the paper)
+        self.angle_vector = nn.Linear(rep, 2) if angle_vector_head else None
         # visible-part attention w_r: from f_l (learned partial visibility) with the occlusion
         # head, from the squeezed f_r (SENet+) without it
         if attention:
@@ -148,7 +151,8 @@ class EllipseHead(nn.Module):
         return cls(channels, config.representation_size, config.ellipse_roi_sizes[1], config.num_classes,
                    occlusion_head=config.occlusion_head, attention=config.attention,
                    concat_ellipse_features=config.concat_ellipse_features,
-                   deepparts_patterns=config.deepparts_patterns, predict_sigma=config.predict_sigma)
+                   deepparts_patterns=config.deepparts_patterns, predict_sigma=config.predict_sigma,
+                   angle_vector_head=config.angle_vector_head)
 
     def forward(self, f14: Tensor, f7: Tensor) -> dict[str, Tensor]:
         latent, mask_logits = self.unet(f14, f7)
@@ -156,6 +160,8 @@ class EllipseHead(nn.Module):
         out = {"offsets": self.offsets(f_e)}
         if self.log_scales is not None:
             out["laplace_scales"] = torch.exp(self.log_scales(f_e).clamp(-8.0, 5.0))
+        if self.angle_vector is not None:
+            out["angle_vector"] = self.angle_vector(f_e)
         if mask_logits is not None:
             out["mask_logits"] = mask_logits
         f_r = f7

@@ -27,6 +27,7 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import batched_nms, clip_boxes_to_image
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
+from .angle_vector import angle_vector_loss, with_vector_angle
 from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
@@ -95,12 +96,14 @@ class EllipseRoIHeads(RoIHeads):
     def __init__(self, box_roi_pool: FixedScaleRoIAlign, box_head: RefinementBoxHead, square_pool: SquareRoIAlign,
                  ellipse_head: EllipseHead, coder: EllipseCoder, *, refine_region: bool, angle_rectification: bool,
                  ellipse_loss_weight: float, occlusion_loss_weight: float, score_logit_shift: float,
-                 box_batch_size_per_image: int, score_thresh: float, nms_thresh: float, detections_per_img: int):
+                 box_batch_size_per_image: int, score_thresh: float, nms_thresh: float, detections_per_img: int,
+                 angle_vector_loss_weight: float = 1.0):
         """``box_roi_pool`` / ``box_head``: the feature-region refinement on the proposals' RoIs;
         ``square_pool``: RoIAlign over the extended squares Q (or the resized boxes); ``coder``: the
         ellipse offsets (six, or five with delta_s held at 0). ``refine_region`` (R): the ellipse
         stage pools the refined visible box, else the proposal. ``angle_rectification``: rho of
-        Eq. 10 in L_e. The loss weights multiply L_e and L_occl; ``score_logit_shift`` is the
+        Eq. 10 in L_e. The loss weights multiply L_e, L_occl and the angle-vector loss of the head's
+        optional doubled-angle readout (:mod:`detector.angle_vector`); ``score_logit_shift`` is the
         calibration of the score sigmoid(z - shift); the rest are torchvision's RoIHeads settings."""
         super().__init__(box_roi_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
                          batch_size_per_image=box_batch_size_per_image, positive_fraction=0.25,
@@ -113,6 +116,7 @@ class EllipseRoIHeads(RoIHeads):
         self.angle_rectification = bool(angle_rectification)
         self.ellipse_loss_weight = float(ellipse_loss_weight)
         self.occlusion_loss_weight = float(occlusion_loss_weight)
+        self.angle_vector_loss_weight = float(angle_vector_loss_weight)
         self.score_logit_shift = float(score_logit_shift)
 
     @classmethod
@@ -128,7 +132,8 @@ class EllipseRoIHeads(RoIHeads):
                    angle_rectification=config.angle_rectification, ellipse_loss_weight=config.ellipse_loss_weight,
                    occlusion_loss_weight=config.occlusion_loss_weight, score_logit_shift=config.score_logit_shift,
                    box_batch_size_per_image=config.box_batch_size_per_image, score_thresh=config.score_thresh,
-                   nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img)
+                   nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
+                   angle_vector_loss_weight=config.angle_vector_loss_weight)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
                       image_shapes: list[tuple[int, int]]) -> list[Tensor]:
@@ -178,6 +183,9 @@ class EllipseRoIHeads(RoIHeads):
                 grid = squares_xyxy if self.square_pool.square else all_regions
                 mask_t = visible_ellipse_targets(gt_pos, all_regions[pos], grid[pos], size)
                 losses["loss_occlusion"] = self.occlusion_loss_weight * occlusion_loss(out["mask_logits"][pos], mask_t)
+            if "angle_vector" in out:
+                losses["loss_angle_vector"] = self.angle_vector_loss_weight * angle_vector_loss(
+                    out["angle_vector"][pos], gt_pos, angle_known[pos], n)
             if "laplace_scales" in out:
                 resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
                 losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n, term_mask)
@@ -189,7 +197,10 @@ class EllipseRoIHeads(RoIHeads):
         logits = out["class_logits"]
         # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
         scores = torch.sigmoid(logits[:, 1] - logits[:, 0] - self.score_logit_shift)
-        ellipses = self.coder.decode(out["offsets"], squares)
+        offsets = out["offsets"]
+        if "angle_vector" in out:  # the doubled-angle readout gives Theta (detector.angle_vector)
+            offsets = with_vector_angle(offsets, out["angle_vector"])
+        ellipses = self.coder.decode(offsets, squares)
         sigmas = self.coder.sigmas(out["offsets"], out["laplace_scales"], squares) if "laplace_scales" in out else None
         counts = [len(r) for r in regions]
         results = []
@@ -244,7 +255,8 @@ class EllipseRCNN(nn.Module):
       ``boxes`` (N, 4) visible boxes xyxy px, ``labels`` (N,) int64 (all 1), ``ellipses`` (N, 5)
       whole ellipses. Returns a dict of scalar losses: ``loss_objectness``, ``loss_rpn_box_reg``,
       ``loss_classifier``, ``loss_box_reg``, ``loss_ellipse``, ``loss_occlusion`` (occlusion head)
-      and ``loss_sigma`` (``predict_sigma``); the total loss is their sum.
+      ``loss_sigma`` (``predict_sigma``) and ``loss_angle_vector`` (``angle_vector_head``); the total
+      loss is their sum.
     * eval: a list of dicts per image: ``boxes`` (N, 4) refined visible boxes, ``ellipses`` (N, 5)
       normalised, ``scores`` (N,), ``labels`` (N,), ``sigmas`` (N, 5) 1-sigma in px/rad when
       ``predict_sigma``; all in the input image's pixels.

@@ -24,6 +24,7 @@ ABLATIONS = {
     "senet": dict(occlusion_head=False, attention=True),
     "star": dict(concat_ellipse_features=False),
     "no_sigma": dict(predict_sigma=False),
+    "angle_vector": dict(angle_vector_head=True),
     # the regression strategies of Fig. 7
     "fig7_a": dict(feature_region="resized_box", visibility_scale=False, angle_rectification=False,
                    refine_region=False, occlusion_head=False, attention=False),
@@ -84,6 +85,8 @@ def test_train_mode_gives_finite_losses_for_each_ablation(name, scenes):
         expected.add("loss_occlusion")
     if cfg.predict_sigma:
         expected.add("loss_sigma")
+    if cfg.angle_vector_head:
+        expected.add("loss_angle_vector")
     assert set(losses) == expected
     assert all(v.ndim == 0 and bool(torch.isfinite(v)) for v in losses.values())
     assert float(losses["loss_ellipse"].detach()) > 0

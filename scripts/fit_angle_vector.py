@@ -32,6 +32,7 @@ from detector.image_io import read_image_rgb  # noqa: E402
 from detector.mixed_data import object_diameters  # noqa: E402
 from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
 from quadric_slam.errors import InputError, run_command  # noqa: E402
+from quadric_slam.scene_io import file_sha256  # noqa: E402
 
 HEAD = "roi_heads.ellipse_head.angle_vector"
 
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     state[HEAD + ".bias"] = torch.tensor(c, dtype=dtype)
     new_config = dataclasses.replace(config, angle_vector_head=True)
     meta = {**weights.metadata, "angle_vector_fit": {
-        "from": str(args.weights), "train_sets": list(args.train_set), "objects": int(sum(len(f) for f in feats)),
+        "from": str(args.weights), "from_sha256": file_sha256(args.weights), "train_sets": list(args.train_set), "objects": int(sum(len(f) for f in feats)),
         "ridge": args.ridge, "min_visibility": args.min_visibility,
         "command": "python scripts/fit_angle_vector.py " + " ".join(sys.argv[1:])}}
     save_weights(args.out, state, new_config, meta)

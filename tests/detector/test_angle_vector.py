@@ -128,8 +128,16 @@ def test_fit_script_adds_the_readout_and_changes_only_the_angle(tmp_path):
     centre = d0["ellipses"][:, :2]
     assert torch.allclose(centre, d1["ellipses"][:, :2])
     assert torch.allclose(d0["ellipses"][:, 2:4], d1["ellipses"][:, 2:4])
-    # a second fit on a model that has the readout is refused with one line
+    # refitting the fitted model (f_e does not depend on the readout) gives the same readout
+    refit = tmp_path / "refit.safetensors"
     again = subprocess.run([sys.executable, str(ROOT / "scripts" / "fit_angle_vector.py"), "--weights", str(out),
-                            "--train-set", str(ann), "--out", str(tmp_path / "x.safetensors")],
-                           capture_output=True, text=True, cwd=ROOT)
-    assert again.returncode == 2 and "angle_vector_head" in again.stderr and "Traceback" not in again.stderr
+                            "--train-set", str(ann), "--out", str(refit)], capture_output=True, text=True, cwd=ROOT)
+    assert again.returncode == 0, again.stderr
+    assert all(torch.equal(v, load_weights(refit).state_dict[k]) for k, v in after.state_dict.items())
+    # a set with no usable object is one line naming the file, and nothing is written
+    empty = write_tiny_coco(tmp_path / "empty", 0, empty_images=2)
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "fit_angle_vector.py"), "--weights", str(src),
+                          "--train-set", str(empty), "--out", str(tmp_path / "none.safetensors")],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and str(empty) in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "none.safetensors").exists()

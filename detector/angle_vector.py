@@ -8,7 +8,8 @@ doubled-angle vector
     v = (cos 2 Theta, sin 2 Theta)
 
 which is continuous in the axis direction (Theta and Theta + pi give the same v) and is decoded as
-``Theta = atan2(v_y, v_x) / 2``. Its loss is the squared error of v, weighted per object by the
+``Theta = atan2(v_y, v_x) / 2``. Its loss (:func:`detector.losses.angle_vector_loss`) is the squared error
+of v, weighted per object by the
 elongation ``epsilon = (a - b) / (a + b)`` of its GT ellipse: a near-round object's angle is close to
 noise and barely changes its ellipse, so it should barely pull the readout. Circles (a == b, the ACFR
 apples) and box-only objects have no angle and are left out, as in L_e.
@@ -41,14 +42,6 @@ def delta_theta_from_vectors(v: Tensor) -> Tensor:
 def elongation(ellipses: Tensor) -> Tensor:
     """``(a - b) / (a + b)`` of ellipses ``(..., 5)`` with ``a >= b``: 0 for a circle, towards 1 for a needle."""
     return (ellipses[..., 2] - ellipses[..., 3]) / (ellipses[..., 2] + ellipses[..., 3])
-
-
-def angle_vector_loss(pred: Tensor, gt_ellipses: Tensor, angle_known: Tensor, num_sampled: int) -> Tensor:
-    """``sum_i epsilon_i ||v_i - v*_i||^2 / N`` over the positives ``(P, 2)`` whose angle is defined
-    (``angle_known`` (P,) bool), normalised like L_e by the number N of sampled RoIs."""
-    w = torch.where(angle_known, elongation(gt_ellipses).clamp(min=0.0), torch.zeros_like(gt_ellipses[:, 0]))
-    err = (pred - doubled_angle_vectors(gt_ellipses[:, 4])).pow(2).sum(dim=1)
-    return (w * err).sum() / max(num_sampled, 1)
 
 
 def with_vector_angle(offsets: Tensor, vectors: Tensor) -> Tensor:

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .angle_vector import doubled_angle_vectors, elongation
 from .ellipse_coder import angle_residual
 
 # smooth-L1 transition, the same as torchvision's box-regression loss
@@ -55,3 +56,13 @@ def occlusion_loss(mask_logits: Tensor, mask_targets: Tensor) -> Tensor:
     if mask_logits.numel() == 0:
         return mask_logits.sum() * 0.0
     return F.binary_cross_entropy_with_logits(mask_logits, mask_targets)
+
+
+def angle_vector_loss(pred: Tensor, gt_ellipses: Tensor, angle_known: Tensor, num_sampled: int) -> Tensor:
+    """The doubled-angle readout's loss (beyond the paper, :mod:`detector.angle_vector`):
+    ``sum_i epsilon_i ||v_i - v*_i||^2 / N`` over the positives ``(P, 2)`` whose angle is defined
+    (``angle_known`` (P,) bool), ``epsilon = (a - b) / (a + b)`` of the GT ellipse, normalised like L_e
+    by the number N of sampled RoIs."""
+    w = torch.where(angle_known, elongation(gt_ellipses).clamp(min=0.0), torch.zeros_like(gt_ellipses[:, 0]))
+    err = (pred - doubled_angle_vectors(gt_ellipses[:, 4])).pow(2).sum(dim=1)
+    return (w * err).sum() / max(num_sampled, 1)

@@ -27,12 +27,13 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import batched_nms, clip_boxes_to_image
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from .angle_vector import angle_vector_loss, with_vector_angle
+from .angle_vector import with_vector_angle
 from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
 from .heads import EllipseHead, RefinementBoxHead
-from .losses import ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss, occlusion_loss
+from .losses import (angle_vector_loss, ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss,
+                     occlusion_loss)
 from .targets import check_targets
 
 IMAGE_MEAN = [0.485, 0.456, 0.406]

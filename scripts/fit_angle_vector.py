@@ -12,9 +12,10 @@ than ``--min-visibility`` visible and those without an angle (circles, box-only)
 readout ``v = W f_e + c`` is the closed-form weighted ridge fit (:func:`fit_angle_vector`). The output
 is the input model with ``angle_vector_head`` on and the fitted readout; every other tensor and the
 rest of its config (score calibration, inference settings) are kept, so only the angle of its
-detections changes. A model that has a readout already gets it refitted (f_e does not depend on it). Use training sets only: the validation and test splits judge the result.
-``--eval-set`` prints, for each validation set, the 2D angle error (deg) of its elongated objects
-(GT ``a / b >= 1.15``) with the model's own angle and with the fitted readout, same proposals.
+detections changes. A model that has a readout already gets it refitted (f_e does not depend on it).
+Use training sets only: the validation and test splits judge the result. ``--eval-set`` prints, for
+each validation set, the 2D angle error (deg) of its elongated objects (GT ``a / b >= 1.15``) with the
+model's own angle (``pi delta_Theta``) and with the fitted readout, on the same proposals.
 """
 from __future__ import annotations
 

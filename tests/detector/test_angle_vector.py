@@ -12,8 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from detector.angle_vector import (angle_vector_loss, delta_theta_from_vectors, doubled_angle_vectors,
-                                   fit_angle_vector, with_vector_angle)
+from detector.angle_vector import delta_theta_from_vectors, doubled_angle_vectors, fit_angle_vector, with_vector_angle
+from detector.losses import angle_vector_loss
 from detector.model import build_model
 from detector.weights_io import build_model_from_weights, load_weights, save_weights
 

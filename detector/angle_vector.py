@@ -8,13 +8,12 @@ doubled-angle vector
     v = (cos 2 Theta, sin 2 Theta)
 
 which is continuous in the axis direction (Theta and Theta + pi give the same v) and is decoded as
-``Theta = atan2(v_y, v_x) / 2``. Its loss (:func:`detector.losses.angle_vector_loss`) is the squared error
-of v, weighted per object by the
-elongation ``epsilon = (a - b) / (a + b)`` of its GT ellipse: a near-round object's angle is close to
-noise and barely changes its ellipse, so it should barely pull the readout. Circles (a == b, the ACFR
-apples) and box-only objects have no angle and are left out, as in L_e.
+``Theta = atan2(v_y, v_x) / 2``. Its loss (:func:`detector.losses.angle_vector_loss`) is the squared
+error of v, weighted per object by the elongation ``epsilon = (a - b) / (a + b)`` of its GT ellipse: a
+near-round object's angle is close to noise and barely changes its ellipse, so it should barely pull the
+readout. Circles (a == b, the ACFR apples) and box-only objects have no angle and are left out, as in L_e.
 
-The shipped weights trained without it; :func:`fit_angle_vector` fits the linear readout on their
+The shipped weights were trained without it; :func:`fit_angle_vector` fits the linear readout on their
 frozen f_e in closed form (weighted ridge regression, the minimiser of the same loss plus an L2 term),
 from rendered training images with the GT visible boxes as proposals (:func:`ellipse_features_on_boxes`,
 ``scripts/fit_angle_vector.py``).
@@ -76,14 +75,14 @@ def fit_angle_vector(features: np.ndarray, ellipses: np.ndarray, ridge: float = 
     e = np.asarray(ellipses, float).reshape(-1, 5)
     if len(f) != len(e):
         raise ValueError(f"{len(f)} feature rows but {len(e)} ellipses")
-    with np.errstate(invalid="ignore"):
-        w = (e[:, 2] - e[:, 3]) / (e[:, 2] + e[:, 3])
-    w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
+    known = np.isfinite(e).all(axis=1)
+    e = np.where(known[:, None], e, 1.0)  # a harmless unit circle where the ellipse is missing (weight 0)
+    w = elongation(torch.from_numpy(e)).numpy()
+    w = np.where(known & (w > 0), w, 0.0)
     if not (w > 0).any():
         raise ValueError("no object with a defined angle (every ellipse is a circle or missing)")
     xa = np.c_[f, np.ones(len(f))]
-    y = np.c_[np.cos(2.0 * e[:, 4]), np.sin(2.0 * e[:, 4])]
-    y = np.where(np.isfinite(y), y, 0.0)
+    y = doubled_angle_vectors(torch.from_numpy(e[:, 4])).numpy()
     a = (xa * w[:, None]).T @ xa + float(ridge) * np.eye(xa.shape[1])
     coef = np.linalg.solve(a, (xa * w[:, None]).T @ y)  # (R + 1, 2)
     return coef[:-1].T.copy(), coef[-1].copy()

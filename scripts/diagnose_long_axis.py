@@ -38,7 +38,7 @@ from eval_3d import DetectionCache, evaluate_setting, list_settings, seen_in_vie
 from eval.association_metrics import label_detections
 from eval.detector_eval import command_line
 from fusion.localize import DEFAULT_SCORE_THRESH
-from quadric_slam.ellipse import normalize_ellipses
+from quadric_slam.ellipse import abs_angle_difference, normalize_ellipses
 from quadric_slam.ellipsoid import project_ellipsoids
 from quadric_slam.scene_io import Detection, atomic_write_json, atomic_write_text
 
@@ -113,7 +113,7 @@ def recording_angle_errors(errors: list[float], min_ratio: float = ELONGATED_2D_
             hit = truth[n] >= 0 if len(e) else np.zeros(0, bool)
             if hit.any():
                 g = normalize_ellipses(project_ellipsoids([gt[i] for i in truth[n][hit]], cameras[n]))
-                d = np.abs((normalize_ellipses(e[hit])[:, 4] - g[:, 4] + np.pi / 2) % np.pi - np.pi / 2)
+                d = abs_angle_difference(normalize_ellipses(e[hit])[:, 4], g[:, 4])
                 errors.extend(np.degrees(d[g[:, 2] >= min_ratio * g[:, 3]]).tolist())
         return dets
 

@@ -35,6 +35,7 @@ from detector.dataset import image_to_tensor, read_ellipse_coco  # noqa: E402
 from detector.image_io import read_image_rgb  # noqa: E402
 from detector.mixed_data import object_diameters  # noqa: E402
 from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
+from quadric_slam.ellipse import abs_angle_difference  # noqa: E402
 from quadric_slam.errors import InputError, run_command  # noqa: E402
 from quadric_slam.scene_io import file_sha256  # noqa: E402
 
@@ -70,11 +71,6 @@ def set_features(model: torch.nn.Module, annotations: str, fruit_px: float, min_
     return np.concatenate(feats), np.concatenate(ells), np.concatenate(visible)
 
 
-def angle_errors_deg(theta: np.ndarray, gt_theta: np.ndarray) -> np.ndarray:
-    """Axis-angle differences (deg, in [0, 90])."""
-    return np.degrees(np.abs((theta - gt_theta + np.pi / 2) % np.pi - np.pi / 2))
-
-
 def evaluation_rows(model: torch.nn.Module, w: np.ndarray, c: np.ndarray, path: str, fruit_px: float,
                     min_visibility: float, max_images: int | None) -> list[str]:
     """Lines comparing the model's own angle (pi delta_Theta) with the fitted readout's on one set's
@@ -88,7 +84,7 @@ def evaluation_rows(model: torch.nn.Module, w: np.ndarray, c: np.ndarray, path: 
     fitted = 0.5 * np.arctan2(v[:, 1], v[:, 0])
     readouts = (("delta_Theta (the paper's offset)", own), ("doubled-angle readout", fitted))
     for label, theta in readouts:
-        err = angle_errors_deg(theta, e[:, 4])
+        err = np.degrees(abs_angle_difference(theta, e[:, 4]))
         parts = [f"mean {err[elongated].mean():.1f}", f"median {np.median(err[elongated]):.1f}"]
         for name, m in (("visible < 0.6", vis < 0.6), ("visible >= 0.9", vis >= 0.9)):
             if (elongated & m).any():

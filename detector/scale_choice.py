@@ -3,8 +3,9 @@
 The model is trained to see objects about ``fruit_px`` across (within the training scale jitter,
 about 0.55-1.8x). A photo's objects may be 8 px or 1,000 px across, so the detector first runs
 *probe* passes at a ladder of scales (:func:`probe_scales`: native, then 1/3, 1/9, ... while the
-image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found), each on at most a
-few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
+image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found, which then counts
+only for objects too small for the native pass: :meth:`Probe.support`), each on at most a few
+tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
 inside the band the model was trained on votes for the objects' native size. The probe with the
 largest support wins (the sum of its votes' scores, each weighted by how close its size is to
 ``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the
@@ -57,8 +58,17 @@ class Probe:
     def support(self, fruit_px: float) -> float:
         """Sum over the votes of score x closeness of the size to ``fruit_px`` (a log-normal bump of
         width ``SIZE_SIGMA``): a probe that sees the objects at the trained size outweighs one that
-        sees parts of objects that are too large for it, or too small."""
+        sees parts of objects that are too large for it, or too small.
+
+        An upsampling probe (scale > 1, run only when the native-scale probes found nothing) has no
+        support when its median voting object is one the native probe could have seen (native
+        diameter inside the vote band at scale 1): the native pass looked at that size and found
+        nothing confident, so what the upsampled pass finds there is its own artefact (upsampling
+        turns leaves into smooth fruit-sized blobs). Such a probe is trusted only for objects too
+        small for the native pass."""
         v = self.votes(fruit_px)
+        if self.scale > 1.0 and v.any() and np.median(np.asarray(self.diameters, float)[v]) >= BAND[0] * fruit_px:
+            return 0.0
         d = np.asarray(self.diameters, float)[v] * self.scale
         closeness = np.exp(-0.5 * (np.log(d / fruit_px) / SIZE_SIGMA) ** 2)
         return float((np.asarray(self.scores)[v] * closeness).sum())

@@ -148,6 +148,18 @@ def test_probe_ladder_and_choice():
     assert reuse is None and scale == pytest.approx(32 / 60)
 
 
+def test_an_upsampling_probe_counts_only_objects_too_small_for_the_native_pass():
+    native = Probe(1.0, True, np.array([18.0]), np.array([0.3]))  # nothing confident at native scale
+    # 3x finds "fruit" 17-20 px across: a size the native probe would have seen, so it does not count
+    seen_size = Probe(3.0, True, np.array([17.0, 18.0, 20.0, 19.0]), np.full(4, 0.85))
+    assert seen_size.votes(32.0).all() and seen_size.support(32.0) == 0.0
+    assert choose_working_scale([native, seen_size], 32.0) == (1.0, native)
+    # 3x finds fruit 10-12 px across, too small for the native pass: they set the working scale
+    tiny = Probe(3.0, True, np.array([10.0, 11.0, 12.0]), np.full(3, 0.85))
+    assert tiny.support(32.0) > 0
+    assert choose_working_scale([native, tiny], 32.0) == (3.0, tiny)  # 32 / 11 snaps to the probe's 3
+
+
 def test_automatic_scale_finds_the_disc_size():
     # discs 64 px across: the native probe sees them, the working scale brings them to fruit_px
     img = disc_image(400, 300, [(100, 100, 32), (250, 150, 32), (330, 240, 32)])

@@ -37,6 +37,10 @@ MIN_PROBE_SIDE = 96  # px: no probe at a scale where the image's longer side fal
 # training jitter covers 1.8x); above it (small objects, worth upsampling) only up to SNAP_UP.
 SNAP_DOWN = 1.45
 SNAP_UP = 1.25
+# ... and a working scale finer than the winning probe's by more than SNAP_UP needs at least this many
+# votes: a size estimate from one or two detections does not justify a finer pass (see
+# choose_working_scale).
+MIN_UPSAMPLE_VOTES = 3
 MIN_SCALE, MAX_SCALE = 1.0 / 64, 4.0
 
 
@@ -103,15 +107,23 @@ def choose_working_scale(probes: list[Probe], fruit_px: float,
     """``(working scale, the probe to reuse as the final pass or None)`` from the probes: the scale
     that brings the winning probe's median voting object to ``target_px`` (None: ``fruit_px``).
 
-    No vote anywhere: ``(1.0, the native probe if it covered the whole image)``.
+    No vote anywhere: ``(1.0, the native probe if it covered the whole image)``. A working scale finer
+    than the winning probe's by more than ``SNAP_UP`` (objects smaller than the target, which the probe
+    did see, since they voted) needs ``MIN_UPSAMPLE_VOTES`` votes; with fewer, the probe's own scale is
+    kept. On real photos a finer pass from one or two votes adds false detections and finds no more
+    fruit (ACFR: upsampled photos with 1-2 votes, 18 false and 5 true detections against 8 and 4 at
+    native scale; ``results/scale_target/min_upsample_votes.md``), while rendered scenes that gain from
+    upsampling their small fruit have many.
     """
     best = max(probes, key=lambda p: p.support(fruit_px), default=None)
     if best is None or best.support(fruit_px) <= 0:
         native = next((p for p in probes if p.scale == 1.0 and p.whole_image), None)
         return 1.0, native
-    median = float(np.median(np.asarray(best.diameters, float)[best.votes(fruit_px)]))
+    votes = best.votes(fruit_px)
+    median = float(np.median(np.asarray(best.diameters, float)[votes]))
     target = float(fruit_px if target_px is None else target_px)
     scale = float(np.clip(target / median, MIN_SCALE, MAX_SCALE))
-    if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP:
+    few_votes = int(votes.sum()) < MIN_UPSAMPLE_VOTES
+    if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP or (scale > best.scale and few_votes):
         return best.scale, best if best.whole_image else None
     return scale, None

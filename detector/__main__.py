@@ -19,6 +19,8 @@ from pathlib import Path
 
 from quadric_slam.errors import InputError, check_output_file, positive_float, run_command
 
+from . import flip_tta
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 PROG = "python -m detector"
 
@@ -41,7 +43,8 @@ def _detect(args: argparse.Namespace) -> int:
     for start in range(0, len(paths), args.batch_size):
         chunk = paths[start:start + args.batch_size]
         preds = det.predict([read_image_rgb(p) for p in chunk], batch_size=args.batch_size,
-                            score_thresh=args.score_thresh, scale=args.scale, fruit_px=args.fruit_px)
+                            score_thresh=args.score_thresh, scale=args.scale, fruit_px=args.fruit_px,
+                            flip=args.flip_tta)
         for p, pred in zip(chunk, preds):
             out[p.name] = prediction_to_detections(pred)
     save_detections(args.out, out)
@@ -51,7 +54,7 @@ def _detect(args: argparse.Namespace) -> int:
 
 
 def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score_thresh: float | None = None,
-                        scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
+                        scale: float | None = None, fruit_px: float | None = None, flip: bool = False) -> list[dict]:
     """COCO results (``image_id``, ``category_id`` 1, visible ``bbox`` [x, y, w, h], ``score``, ``ellipse``,
     ``sigma``)."""
     from .dataset import read_ellipse_coco
@@ -63,7 +66,7 @@ def predictions_for_set(det, annotations: str | Path, batch_size: int = 8, score
     for start in range(0, len(records), batch_size):
         chunk = records[start:start + batch_size]
         preds = det.predict([read_image_rgb(r.path) for r in chunk], batch_size=batch_size, score_thresh=score_thresh,
-                            scale=scale, fruit_px=fruit_px)
+                            scale=scale, fruit_px=fruit_px, flip=flip)
         for rec, pred in zip(chunk, preds):
             results.extend(prediction_to_coco(pred, rec.image_id))
     return results
@@ -75,7 +78,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .inference import EllipseDetector
 
     det = EllipseDetector.load(args.weights, args.device)
-    results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh, args.scale, args.fruit_px)
+    results = predictions_for_set(det, args.set, args.batch_size, args.score_thresh, args.scale, args.fruit_px,
+                                  args.flip_tta)
     atomic_write_json(args.out, results)
     print(f"{len(results)} predictions -> {args.out}  "
           f"(score with: python -m eval metrics --gt {args.set} --pred {args.out})")
@@ -111,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="working scale (model px per image px); default: chosen per image from probe passes")
         size.add_argument("--fruit-px", type=positive_float, default=None,
                           help="typical object diameter in the images (px); sets the working scale")
+        p.add_argument("--flip-tta", action="store_true", help=flip_tta.CLI_HELP)
     return ap
 
 

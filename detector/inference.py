@@ -32,6 +32,7 @@ import torch
 from .augment import compose_affine, invert_affine, output_size, resize_affine, shift_affine, transform_ellipses
 from .dataset import image_to_tensor
 from .inference_speed import prepare_for_inference
+from .flip_tta import fuse_flip_pair, mirror_detections
 from .scale_choice import Probe, choose_working_scale, probe_scales, probe_settles
 from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights
@@ -109,7 +110,7 @@ class EllipseDetector:
 
     @torch.no_grad()
     def predict(self, images: list[np.ndarray], batch_size: int = 8, score_thresh: float | None = None,
-                scale: float | None = None, fruit_px: float | None = None) -> list[dict]:
+                scale: float | None = None, fruit_px: float | None = None, flip: bool = False) -> list[dict]:
         """Detect objects in each ``(H, W, 3)`` uint8 RGB image.
 
         Returns per image a dict: ``ellipses`` (N, 5) whole objects, ``scores`` (N,),
@@ -121,6 +122,10 @@ class EllipseDetector:
         Native-scale models only: ``scale`` fixes the working scale (input px -> model px);
         ``fruit_px`` gives the objects' typical diameter in input pixels instead (scale =
         :attr:`target_fruit_px` ``/ fruit_px``); neither: chosen automatically per image.
+
+        ``flip``: horizontal-flip test-time augmentation (:mod:`detector.flip_tta`): each image is
+        also detected mirrored, at the working scale chosen for it, and the two passes are fused;
+        twice the time.
         """
         if isinstance(images, np.ndarray) and images.ndim == 3:
             images = [images]
@@ -132,6 +137,8 @@ class EllipseDetector:
             if fruit_px is not None:
                 scale = self.target_fruit_px / float(fruit_px)
             raw = self._predict_native(images, batch_size, scale)
+        if flip:
+            raw = self._fuse_mirrored(images, raw, batch_size)
         out = []
         for d, s in raw:
             keep = np.ones(len(d["scores"]), bool) if score_thresh is None else d["scores"] >= score_thresh
@@ -140,6 +147,22 @@ class EllipseDetector:
             res["scale"] = s
             out.append(res)
         return out
+
+    def _fuse_mirrored(self, images: list[np.ndarray], raw: list[tuple[dict, float]],
+                       batch_size: int) -> list[tuple[dict, float]]:
+        """Detect the mirror image of each image at its working scale (images of one scale batched
+        together) and fuse each with the image's own detections ``raw``."""
+        mirrored: list[dict | None] = [None] * len(images)
+        by_scale: dict[float, list[int]] = {}
+        for k, (_, s) in enumerate(raw):
+            by_scale.setdefault(float(s), []).append(k)
+        for s, idx in by_scale.items():
+            mirror = [np.ascontiguousarray(images[k][:, ::-1]) for k in idx]
+            res = (self._predict_native(mirror, batch_size, s) if self.native_scale
+                   else self._predict_resized(mirror, batch_size))
+            for k, (d, _) in zip(idx, res):
+                mirrored[k] = mirror_detections(d, images[k].shape[1])
+        return [(fuse_flip_pair(d, m), s) for (d, s), m in zip(raw, mirrored)]
 
     # ------------------------------------------------------------------ fixed-size models
     def _predict_resized(self, images: list[np.ndarray], batch_size: int) -> list[tuple[dict, float]]:

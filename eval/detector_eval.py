@@ -91,8 +91,9 @@ def preset_metrics(gt: GroundTruthSet, results: list[dict], preset: str, **kwarg
 
 
 def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: float | None = None,
-                read_image=None, warmup: bool = True) -> tuple[list[dict], float]:
+                read_image=None, warmup: bool = True, flip: bool = False) -> tuple[list[dict], float]:
     """``(COCO results, seconds in detector.predict)`` for ``records`` (:class:`detector.dataset.ImageRecord`).
+    ``flip``: horizontal-flip test-time augmentation (:mod:`detector.flip_tta`).
 
     ``warmup``: one untimed ``predict`` of the first batch first (allocator, kernel selection).
 
@@ -105,12 +106,12 @@ def predict_set(detector, records: Sequence, batch_size: int = 8, score_thresh: 
     seconds = 0.0
     if warmup and len(records):
         detector.predict([read_image(r.path) for r in records[:batch_size]], batch_size=batch_size,
-                         score_thresh=score_thresh)
+                         score_thresh=score_thresh, flip=flip)
     for start in range(0, len(records), max(1, int(batch_size))):
         chunk = records[start:start + batch_size]
         images = [read_image(r.path) for r in chunk]
         t0 = time.perf_counter()
-        preds = detector.predict(images, batch_size=batch_size, score_thresh=score_thresh)
+        preds = detector.predict(images, batch_size=batch_size, score_thresh=score_thresh, flip=flip)
         seconds += time.perf_counter() - t0
         for rec, pred in zip(chunk, preds):
             results.extend(prediction_to_coco(pred, rec.image_id))

@@ -61,6 +61,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from detector.records import prediction_to_coco
 from quadric_slam.detection_metrics import (COCO_IOU_THRESHOLDS, Criteria, DetectionEvaluator, ImageDetections,
                                             box_iou_matrix)
@@ -260,7 +261,8 @@ def ellipse_metrics(set_path: str | Path, results: list[dict], kind: str) -> dic
 
 
 def run_detector(detector, records: Sequence, batch_size: int = 8, scale: float | None = None,
-                 fruit_px: float | None = None, read_image: Callable | None = None) -> tuple[list[dict], dict]:
+                 fruit_px: float | None = None, read_image: Callable | None = None,
+                 flip: bool = False) -> tuple[list[dict], dict]:
     """``(COCO results, timing)`` of ``detector`` (an :class:`detector.inference.EllipseDetector`)
     over ``records`` at native size. ``timing``: ``seconds_per_image`` (mean time in ``predict``,
     decoding excluded, after one untimed warm-up image), ``mean_scale`` / ``min_scale`` /
@@ -271,13 +273,13 @@ def run_detector(detector, records: Sequence, batch_size: int = 8, scale: float 
     scales: list[float] = []
     seconds = 0.0
     if records:
-        detector.predict([read_image(records[0].path)], batch_size=1, scale=scale, fruit_px=fruit_px)
+        detector.predict([read_image(records[0].path)], batch_size=1, scale=scale, fruit_px=fruit_px, flip=flip)
     step = max(1, int(batch_size))
     for start in range(0, len(records), step):
         chunk = records[start:start + step]
         images = [read_image(r.path) for r in chunk]
         t0 = time.perf_counter()
-        preds = detector.predict(images, batch_size=step, scale=scale, fruit_px=fruit_px)
+        preds = detector.predict(images, batch_size=step, scale=scale, fruit_px=fruit_px, flip=flip)
         seconds += time.perf_counter() - t0
         for rec, pred in zip(chunk, preds):
             results += prediction_to_coco(pred, rec.image_id)
@@ -439,7 +441,9 @@ def metrics_markdown(m: dict) -> str:
     t = m["at_threshold"]
     lines = [f"# Real photos: {m['set']}", "",
              f"Weights: `{m.get('weights')}`; {m['n_images']} images, {m['n_gt']} GT ({m['split_kind']}), "
-             f"{m['n_predictions']} predictions at the model's own score threshold.", "",
+             f"{m['n_predictions']} predictions at the model's own score threshold"
+             + ("; horizontal-flip test-time augmentation (`--flip-tta`)." if m.get("settings", {}).get("flip_tta")
+                else "."), "",
              f"## At score >= {t['score_thresh']:g}, box IoU >= {t['iou']:g} ({t['boxes']})", "",
              "| precision | recall | F1 | TP | FP | FN | ignored GT (slivers) | median centre error (px) "
              "| (fraction of radius) |",
@@ -488,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scale", type=float, help="fixed working scale (model px per input px); default automatic")
     g.add_argument("--fruit-px", type=float, help="the fruit's typical diameter in input px (sets the scale)")
+    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
     p.add_argument("--figure", type=int, default=0, metavar="N", help="draw N images into DIR/detections.png")
     p.add_argument("--batch-size", type=int, default=8, help="images (or tiles) per forward pass (default 8)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
@@ -527,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
             records = records[:args.max_images]
         split_kind(records)  # refuse a mixed split before running the model
         det = EllipseDetector.load(args.weights, device=args.device)
-        results, timing = run_detector(det, records, args.batch_size, args.scale, args.fruit_px)
+        results, timing = run_detector(det, records, args.batch_size, args.scale, args.fruit_px, flip=args.flip_tta)
         timing["device"] = str(det.device)
         metrics = evaluate(args.set, records, results, args.score_thresh, args.iou)
         wpath = getattr(det, "weights_path", None)
@@ -535,6 +540,7 @@ def main(argv: list[str] | None = None) -> int:
                         "weights_sha256": sha256_prefix(wpath) if wpath is not None and Path(wpath).is_file() else None,
                         "budget": weights_budget(getattr(det, "metadata", None)),
                         "settings": {"score_thresh": args.score_thresh, "iou": args.iou, "scale": args.scale,
+                                     "flip_tta": args.flip_tta,
                                      "fruit_px": args.fruit_px, "preset": ROF_PRESET, "sliver_px": SLIVER_PX,
                                      "max_images": args.max_images},
                         "timing": timing,

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from quadric_slam.camera import Camera
 from quadric_slam.errors import InputError, check_output_dir, check_output_file, positive_float, run_command
 from quadric_slam.scene_io import (
@@ -90,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "default: chosen per image from probe passes")
     size.add_argument("--fruit-px", type=positive_float, default=None,
                       help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
+    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
     p.add_argument("--score-thresh", type=score_fraction, default=None,
                    help=f"use detections scoring at least this (default {DEFAULT_SCORE_THRESH} for the detector's own; "
                         "with --detections, all unless given; detections without a score are kept)")
@@ -206,27 +208,28 @@ DEFAULT_SCORE_THRESH = 0.1
 
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,
-                  fruit_px: float | None = None,
-                  score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
+                  fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH,
+                  flip: bool = False) -> dict[str, list[Detection]]:
     """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image; ``scale`` /
     ``fruit_px`` set the working scale (native-scale models; default: automatic per image);
-    detections scoring below ``score_thresh`` are dropped (None: the model's own threshold)."""
+    detections scoring below ``score_thresh`` are dropped (None: the model's own threshold);
+    ``flip``: horizontal-flip test-time augmentation (:mod:`detector.flip_tta`)."""
     from tqdm import tqdm
 
     from detector.records import prediction_to_detections
 
     return {name: prediction_to_detections(detector.predict([images[name]], scale=scale, fruit_px=fruit_px,
-                                                            score_thresh=score_thresh)[0])
+                                                            score_thresh=score_thresh, flip=flip)[0])
             for name in tqdm(list(images), desc="detecting", unit="image", file=sys.stderr, disable=not progress)}
 
 
 def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool, scale: float | None = None,
-                 fruit_px: float | None = None,
-                 score_thresh: float | None = DEFAULT_SCORE_THRESH) -> dict[str, list[Detection]]:
+                 fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH,
+                 flip: bool = False) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
-    return detect_images(EllipseDetector.load(weights), images, progress, scale, fruit_px, score_thresh)
+    return detect_images(EllipseDetector.load(weights), images, progress, scale, fruit_px, score_thresh, flip)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -373,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
                           for n, ds in detections.items()}
     else:
         thresh = DEFAULT_SCORE_THRESH if args.score_thresh is None else args.score_thresh
-        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh)
+        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh, args.flip_tta)
     detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
 
     # a large run writes its recording and size plot through a helper process (fusion.output_worker)

@@ -109,8 +109,9 @@ def ellipse_to_conic(ellipses: np.ndarray) -> np.ndarray:
     return c
 
 
-def _ellipse_from_center_and_shape(ctr: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """Ellipse parameters from centre (..., 2) and a positive-definite shape matrix M (..., 2, 2)."""
+def ellipse_from_center_and_shape(ctr: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Ellipse parameters from centre (..., 2) and a positive-definite shape matrix M (..., 2, 2): the
+    inverse of :func:`ellipse_shape_matrix` (a >= b, theta wrapped to (-pi/2, pi/2])."""
     m00, m11, m01 = m[..., 0, 0], m[..., 1, 1], 0.5 * (m[..., 0, 1] + m[..., 1, 0])
     half_tr = 0.5 * (m00 + m11)
     rad = np.sqrt(0.25 * (m00 - m11) ** 2 + m01**2)
@@ -139,7 +140,7 @@ def dual_conic_to_ellipse(dual_conics: np.ndarray) -> np.ndarray:
     d = d / scale[..., None, None]
     ctr = -d[..., :2, 2]
     m = d[..., :2, :2] + ctr[..., :, None] * ctr[..., None, :]
-    return _ellipse_from_center_and_shape(ctr, m)
+    return ellipse_from_center_and_shape(ctr, m)
 
 
 def conic_to_ellipse(conics: np.ndarray) -> np.ndarray:
@@ -159,7 +160,7 @@ def conic_to_ellipse(conics: np.ndarray) -> np.ndarray:
     k = c[..., 2, 2] + np.einsum("...i,...i->...", c[..., :2, 2], ctr)
     # ellipse: (x-c)^T A (x-c) = -k  =>  M = -k A^-1
     m = -k[..., None, None] * ainv
-    return _ellipse_from_center_and_shape(ctr, m)
+    return ellipse_from_center_and_shape(ctr, m)
 
 
 def ellipse_bbox(ellipses: np.ndarray) -> np.ndarray:

@@ -56,6 +56,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from detector.coco_format import read_ellipse_coco_set
 from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections
@@ -104,8 +105,9 @@ class DetectionCache:
     returns those scoring at least ``score_thresh``."""
 
     def __init__(self, folder: Path, score_thresh: float = DEFAULT_SCORE_THRESH, scale: float | None = None,
-                 fruit_px: float | None = None):
+                 fruit_px: float | None = None, flip: bool = False):
         self.folder = folder
+        self.flip = flip
         self.score_thresh = float(score_thresh)
         self.scale = scale
         self.fruit_px = fruit_px
@@ -119,9 +121,9 @@ class DetectionCache:
             f"_{sha256_prefix(config, 8)}" if config.is_file() else ""))
         # the scene set's full path, not its folder name: two sets may both be called scenes3d_3view
         set_tag = hashlib.sha256(str(setting.parent.resolve()).encode()).hexdigest()[:12]
-        # a fixed working scale or fruit size gets its own cache (default: the automatic choice)
+        # a fixed working scale or fruit size, or flip TTA, gets its own cache (default: the automatic choice)
         scale_tag = ("" if self.scale is None else f"_scale{self.scale:g}") + (
-            "" if self.fruit_px is None else f"_fruitpx{self.fruit_px:g}")
+            "" if self.fruit_px is None else f"_fruitpx{self.fruit_px:g}") + ("_flip" if self.flip else "")
         path = self.folder / f"{tag}{scale_tag}" / f"{setting.parent.name}_{set_tag}" / f"{setting.name}.json"
         if not path.is_file():
             if tag not in self._detectors:
@@ -131,7 +133,7 @@ class DetectionCache:
             det = self._detectors[tag]
             images = images_of()
             out = detect_images(det, {name: images[name] for name in cameras}, scale=self.scale,
-                                fruit_px=self.fruit_px, score_thresh=None)
+                                fruit_px=self.fruit_px, score_thresh=None, flip=self.flip)
             path.parent.mkdir(parents=True, exist_ok=True)
             save_detections(path, out)
         dets = load_detections(path)
@@ -295,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="fixed working scale of the detector (model px per image px); default automatic")
     size.add_argument("--fruit-px", type=positive_float,
                       help="the fruit's typical diameter in image px (sets the scale)")
+    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
     return p
 
 
@@ -313,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         rows_spec.append(("Mask R-CNN+, 3 views", "scenes", "baseline", False))
     tmp = None
     cache_dir = Path(args.cache_dir) if args.cache_dir else Path(tmp := tempfile.mkdtemp(prefix="eval3d_dets_"))
-    cache = DetectionCache(cache_dir, args.score_thresh, args.scale, args.fruit_px)
+    cache = DetectionCache(cache_dir, args.score_thresh, args.scale, args.fruit_px, args.flip_tta)
     association = AssociationConfig(seed_min_score=args.seed_min_score)
     weights_of = {"ellipse_rcnn": args.weights, "baseline": args.baseline_weights, "gt": None}
     try:
@@ -344,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = {"command": command_line(), "score_thresh": args.score_thresh, "seed_min_score": args.seed_min_score,
            "scale": args.scale,
            "fruit_px": args.fruit_px,
+           "flip_tta": args.flip_tta,
            "weights_sha256": {w: sha256_prefix(w) for w in (args.weights, args.baseline_weights) if w},
            "n_settings": len(settings["scenes"]),
            "paper": {k: dict(zip(("rotation_error_deg", "position_error_cm", "size_error_percent"), v))

@@ -27,6 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP  # noqa: E402
 from eval.detector_eval import command_line, sha256_prefix  # noqa: E402
 from quadric_slam.errors import InputError  # noqa: E402
 from quadric_slam.scene_io import atomic_write_json, atomic_write_text  # noqa: E402
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--max-images", type=int, default=None, help="only the first N images (smoke tests)")
+    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
     p.add_argument("--calib-iou", type=float, default=0.7,
                    help="ellipse IoU for the sigma calibration match (default 0.7)")
     return p
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results, predict_s = predict_set(det, records, args.batch_size)
+    results, predict_s = predict_set(det, records, args.batch_size, flip=args.flip_tta)
     wall = time.perf_counter() - t0
     s = PRESETS[args.preset]
     metrics = preset_metrics(gt, results, args.preset)
@@ -139,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
            "n_images": len(records), "n_ground_truth": int(sum(len(v) for v in gt.ellipses.values())),
            "n_predictions": len(results), "device": str(det.device), "torch_threads": torch.get_num_threads(),
            "batch_size": args.batch_size, "ms_per_image": 1000.0 * predict_s / max(len(records), 1),
-           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "method": args.method,
+           "predict_wall_s_incl_decoding": wall, "metrics": metrics, "method": args.method, "flip_tta": args.flip_tta,
            "paper": paper_row(args.preset, args.method),
            "sigma_calibration": calib}
     out = Path(args.out)

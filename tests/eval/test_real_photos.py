@@ -153,7 +153,7 @@ class _GTDetector:
     weights_path = None
     metadata = {"iterations": 123, "train_config": {"batch_size": 4, "crop_size": 160}}
 
-    def predict(self, images, batch_size=8, score_thresh=None, scale=None, fruit_px=None):
+    def predict(self, images, batch_size=8, score_thresh=None, scale=None, fruit_px=None, flip=False):
         out = []
         for im in images:
             c = np.array(CIRCLES[int(im[0, 0, 0]) // 10], float)

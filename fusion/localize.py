@@ -368,6 +368,11 @@ def run(args: argparse.Namespace) -> int:
     gt_records = load_ellipsoids(args.gt) if args.gt else None
     check_out_dir(out, rrd)
     if args.detections:
+        unused = [flag for flag, v in (("--weights", args.weights), ("--scale", args.scale),
+                                       ("--fruit-px", args.fruit_px), ("--flip-tta", args.flip_tta)) if v]
+        if unused:
+            print(f"{PROG}: warning: {', '.join(unused)} set how the detector runs; with --detections it does not "
+                  "run, so they are ignored", file=sys.stderr)
         detections = load_detections(args.detections)
         check_detections_match_poses(detections, cameras, str(args.detections))
         check_object_ids(detections, str(args.detections))

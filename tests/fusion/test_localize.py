@@ -165,6 +165,16 @@ def test_single_view_detections_warn_and_exit_0(scene_dir, tmp_path, capsys):
     assert (out / "recording.rrd").is_file() and (out / "ellipsoids.ply").is_file()
 
 
+def test_detector_options_with_given_detections_are_named_as_ignored(scene_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(_args(scene_dir, out, "--flip-tta", "--scale", "0.5")) == 0
+    err = capsys.readouterr().err
+    assert "--scale, --flip-tta" in err and "ignored" in err
+    assert (out / "ellipsoids.json").is_file()
+    assert main(_args(scene_dir, tmp_path / "out2")) == 0
+    assert "ignored" not in capsys.readouterr().err
+
+
 def test_no_detections_at_all_is_not_an_error(scene_dir, tmp_path, capsys):
     d = _copy(scene_dir, tmp_path)
     _edit_json(d / "detections.json", lambda x: [v.__setitem__("detections", []) for v in x["views"]])

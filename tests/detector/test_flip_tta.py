@@ -94,3 +94,20 @@ def test_predict_with_flip_commutes_with_mirroring_the_image():
     kp = np.lexsort(plain["ellipses"][:, :2].T)
     assert np.allclose(a["ellipses"][ka, :2], plain["ellipses"][kp, :2], atol=0.6)
     assert a["scale"] == 1.0
+
+
+def test_flip_on_a_fixed_size_model_maps_back_to_the_input_pixels():
+    import torch
+
+    from detector.config import ModelConfig
+    from detector.inference import EllipseDetector
+    from tests.detector.test_native_scale import BlobDetector
+
+    det = EllipseDetector(BlobDetector(), ModelConfig(image_size=128), torch.device("cpu"))
+    img = disc_image(256, 192, [(60, 70, 16), (180, 120, 20)])
+    plain = det.predict([img])[0]
+    both = det.predict([img], flip=True)[0]
+    assert len(both["scores"]) == 2 and np.allclose(both["scores"], 0.9)
+    kp, kb = np.lexsort(plain["ellipses"][:, :2].T), np.lexsort(both["ellipses"][:, :2].T)
+    assert np.allclose(both["ellipses"][kb, :2], plain["ellipses"][kp, :2], atol=1.0)
+    assert np.allclose(both["ellipses"][kb, :2], [[60, 70], [180, 120]], atol=1.5)

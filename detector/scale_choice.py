@@ -3,9 +3,8 @@
 The model is trained to see objects about ``fruit_px`` across (within the training scale jitter,
 about 0.55-1.8x). A photo's objects may be 8 px or 1,000 px across, so the detector first runs
 *probe* passes at a ladder of scales (:func:`probe_scales`: native, then 1/3, 1/9, ... while the
-image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found, which then counts
-only for objects too small for the native pass: :meth:`Probe.support`), each on at most a few
-tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
+image keeps at least ``MIN_PROBE_SIDE`` px, and 3x only when nothing was found), each on at most a
+few tiles. Every confident detection (score >= ``PROBE_SCORE``) whose size at its probe scale is
 inside the band the model was trained on votes for the objects' native size. The probe with the
 largest support wins (the sum of its votes' scores, each weighted by how close its size is to
 ``fruit_px``: a probe at which the objects are too large finds confident *parts* of them), and the
@@ -37,10 +36,6 @@ MIN_PROBE_SIDE = 96  # px: no probe at a scale where the image's longer side fal
 # training jitter covers 1.8x); above it (small objects, worth upsampling) only up to SNAP_UP.
 SNAP_DOWN = 1.45
 SNAP_UP = 1.25
-# ... and a working scale finer than the winning probe's by more than SNAP_UP needs at least this many
-# votes: a size estimate from one or two detections does not justify a finer pass (see
-# choose_working_scale).
-MIN_UPSAMPLE_VOTES = 3
 MIN_SCALE, MAX_SCALE = 1.0 / 64, 4.0
 
 
@@ -62,17 +57,8 @@ class Probe:
     def support(self, fruit_px: float) -> float:
         """Sum over the votes of score x closeness of the size to ``fruit_px`` (a log-normal bump of
         width ``SIZE_SIGMA``): a probe that sees the objects at the trained size outweighs one that
-        sees parts of objects that are too large for it, or too small.
-
-        An upsampling probe (scale > 1, run only when the native-scale probes found nothing) has no
-        support when its median voting object is one the native probe could have seen (native
-        diameter inside the vote band at scale 1): the native pass looked at that size and found
-        nothing confident, so what the upsampled pass finds there is its own artefact (upsampling
-        turns leaves into smooth fruit-sized blobs). Such a probe is trusted only for objects too
-        small for the native pass."""
+        sees parts of objects that are too large for it, or too small."""
         v = self.votes(fruit_px)
-        if self.scale > 1.0 and v.any() and np.median(np.asarray(self.diameters, float)[v]) >= BAND[0] * fruit_px:
-            return 0.0
         d = np.asarray(self.diameters, float)[v] * self.scale
         closeness = np.exp(-0.5 * (np.log(d / fruit_px) / SIZE_SIGMA) ** 2)
         return float((np.asarray(self.scores)[v] * closeness).sum())
@@ -107,23 +93,15 @@ def choose_working_scale(probes: list[Probe], fruit_px: float,
     """``(working scale, the probe to reuse as the final pass or None)`` from the probes: the scale
     that brings the winning probe's median voting object to ``target_px`` (None: ``fruit_px``).
 
-    No vote anywhere: ``(1.0, the native probe if it covered the whole image)``. A working scale finer
-    than the winning probe's by more than ``SNAP_UP`` (objects smaller than the target, which the probe
-    did see, since they voted) needs ``MIN_UPSAMPLE_VOTES`` votes; with fewer, the probe's own scale is
-    kept. On real photos a finer pass from one or two votes adds false detections and finds no more
-    fruit (ACFR: upsampled photos with 1-2 votes, 18 false and 5 true detections against 8 and 4 at
-    native scale; ``results/scale_target/min_upsample_votes.md``), while rendered scenes that gain from
-    upsampling their small fruit have many.
+    No vote anywhere: ``(1.0, the native probe if it covered the whole image)``.
     """
     best = max(probes, key=lambda p: p.support(fruit_px), default=None)
     if best is None or best.support(fruit_px) <= 0:
         native = next((p for p in probes if p.scale == 1.0 and p.whole_image), None)
         return 1.0, native
-    votes = best.votes(fruit_px)
-    median = float(np.median(np.asarray(best.diameters, float)[votes]))
+    median = float(np.median(np.asarray(best.diameters, float)[best.votes(fruit_px)]))
     target = float(fruit_px if target_px is None else target_px)
     scale = float(np.clip(target / median, MIN_SCALE, MAX_SCALE))
-    few_votes = int(votes.sum()) < MIN_UPSAMPLE_VOTES
-    if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP or (scale > best.scale and few_votes):
+    if best.scale / SNAP_DOWN <= scale <= best.scale * SNAP_UP:
         return best.scale, best if best.whole_image else None
     return scale, None

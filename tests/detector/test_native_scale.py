@@ -17,7 +17,7 @@ from detector.inference import EllipseDetector
 from detector.losses import ellipse_regression_loss, laplace_nll_loss
 from detector.mixed_data import CropParams, MixedCropDataset, make_mixed_target, object_diameters
 from detector.model import build_model
-from detector.scale_choice import MIN_UPSAMPLE_VOTES, Probe, choose_working_scale, probe_scales, probe_settles
+from detector.scale_choice import Probe, choose_working_scale, probe_scales
 from detector.tiling import cut_by_inner_edge, merge_detections, tile_grid
 
 
@@ -146,33 +146,6 @@ def test_probe_ladder_and_choice():
     # a clear size far from any probe: a new scale, no reuse
     scale, reuse = choose_working_scale([Probe(1.0, True, np.array([60.0] * 5), np.full(5, 0.9))], 32.0)
     assert reuse is None and scale == pytest.approx(32 / 60)
-
-
-def test_a_finer_pass_needs_enough_votes():
-    # two confident objects 20 px across: too thin a size estimate to upsample, the native probe is the answer
-    two = Probe(1.0, True, np.array([20.0, 21.0]), np.array([0.8, 0.7]))
-    assert choose_working_scale([two], 32.0) == (1.0, two)
-    assert probe_settles(two, 32.0)
-    # MIN_UPSAMPLE_VOTES of them: upsampled so the median reaches 32 px
-    many = Probe(1.0, True, np.array([20.0, 21.0, 19.0, 20.0][:MIN_UPSAMPLE_VOTES]), np.full(MIN_UPSAMPLE_VOTES, 0.8))
-    scale, reuse = choose_working_scale([many], 32.0)
-    assert reuse is None and scale == pytest.approx(32.0 / float(np.median(many.diameters)))
-    # a coarser pass needs no such count: one fruit 60 px across is brought down to 32 px
-    one_large = Probe(1.0, True, np.array([60.0]), np.array([0.9]))
-    scale, reuse = choose_working_scale([one_large], 32.0)
-    assert reuse is None and scale == pytest.approx(32 / 60)
-
-
-def test_an_upsampling_probe_counts_only_objects_too_small_for_the_native_pass():
-    native = Probe(1.0, True, np.array([18.0]), np.array([0.3]))  # nothing confident at native scale
-    # 3x finds "fruit" 17-20 px across: a size the native probe would have seen, so it does not count
-    seen_size = Probe(3.0, True, np.array([17.0, 18.0, 20.0, 19.0]), np.full(4, 0.85))
-    assert seen_size.votes(32.0).all() and seen_size.support(32.0) == 0.0
-    assert choose_working_scale([native, seen_size], 32.0) == (1.0, native)
-    # 3x finds fruit 10-12 px across, too small for the native pass: they set the working scale
-    tiny = Probe(3.0, True, np.array([10.0, 11.0, 12.0]), np.full(3, 0.85))
-    assert tiny.support(32.0) > 0
-    assert choose_working_scale([native, tiny], 32.0) == (3.0, tiny)  # 32 / 11 snaps to the probe's 3
 
 
 def test_automatic_scale_finds_the_disc_size():

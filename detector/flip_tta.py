@@ -35,12 +35,9 @@ def mirror_detections(d: dict, width: int) -> dict:
     """A prediction dict of the mirrored image (``ellipses``, ``scores``, ``visible_boxes``,
     ``sigmas`` or None, in pixels of the mirrored image) in pixels of the image itself."""
     a = hflip_affine(width)
-    out = dict(d)
-    out["ellipses"] = transform_ellipses(d["ellipses"], a)
-    out["visible_boxes"] = transform_box_corners(d["visible_boxes"], a)
-    if d.get("sigmas") is not None:
-        out["sigmas"] = np.asarray(d["sigmas"], float).copy()  # a reflection keeps every 1-sigma
-    return out
+    # a reflection keeps the scores and every 1-sigma as they are
+    return {**d, "ellipses": transform_ellipses(d["ellipses"], a),
+            "visible_boxes": transform_box_corners(d["visible_boxes"], a)}
 
 
 def fuse_flip_pair(d: dict, m: dict, iou: float = FUSE_IOU) -> dict:
@@ -59,19 +56,18 @@ def fuse_flip_pair(d: dict, m: dict, iou: float = FUSE_IOU) -> dict:
     i, j = pairs[:, 0], pairs[:, 1]
     only1 = np.setdiff1d(np.arange(len(e1)), i)
     only2 = np.setdiff1d(np.arange(len(e2)), j)
-    centre = 0.5 * (e1[i, :2] + e2[j, :2])
+
+    def joined(a: np.ndarray, b: np.ndarray, paired: np.ndarray | None = None) -> np.ndarray:
+        """The pairs (their mean unless ``paired`` is given), then the lone rows of each pass."""
+        return np.concatenate([0.5 * (a[i] + b[j]) if paired is None else paired, a[only1], b[only2]])
+
     shape = 0.5 * (ellipse_shape_matrix(e1[i]) + ellipse_shape_matrix(e2[j]))
-    fused = ellipse_from_center_and_shape(centre, shape) if len(i) else np.zeros((0, 5))
-    ellipses = np.concatenate([fused, e1[only1], e2[only2]])
-    scores = np.concatenate([0.5 * (s1[i] + s2[j]), UNPAIRED_SCORE * s1[only1], UNPAIRED_SCORE * s2[only2]])
-    v1 = np.asarray(d["visible_boxes"], float).reshape(-1, 4)
-    v2 = np.asarray(m["visible_boxes"], float).reshape(-1, 4)
-    out = {"ellipses": ellipses, "scores": scores,
-           "visible_boxes": np.concatenate([0.5 * (v1[i] + v2[j]), v1[only1], v2[only2]])}
+    fused = ellipse_from_center_and_shape(0.5 * (e1[i, :2] + e2[j, :2]), shape) if len(i) else np.zeros((0, 5))
+    scores = joined(UNPAIRED_SCORE * s1, UNPAIRED_SCORE * s2, paired=0.5 * (s1[i] + s2[j]))
+    boxes = [np.asarray(x["visible_boxes"], float).reshape(-1, 4) for x in (d, m)]
+    out = {"ellipses": joined(e1, e2, paired=fused), "scores": scores, "visible_boxes": joined(*boxes),
+           "sigmas": None}
     if d.get("sigmas") is not None and m.get("sigmas") is not None:
-        g1, g2 = np.asarray(d["sigmas"], float).reshape(-1, 5), np.asarray(m["sigmas"], float).reshape(-1, 5)
-        out["sigmas"] = np.concatenate([0.5 * (g1[i] + g2[j]), g1[only1], g2[only2]])
-    else:
-        out["sigmas"] = None
+        out["sigmas"] = joined(*[np.asarray(x["sigmas"], float).reshape(-1, 5) for x in (d, m)])
     order = np.argsort(-scores, kind="stable")
     return {k: (None if v is None else v[order]) for k, v in out.items()}

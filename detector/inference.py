@@ -31,8 +31,8 @@ import torch
 
 from .augment import compose_affine, invert_affine, output_size, resize_affine, shift_affine, transform_ellipses
 from .dataset import image_to_tensor
-from .inference_speed import prepare_for_inference
 from .flip_tta import fuse_flip_pair, mirror_detections
+from .inference_speed import prepare_for_inference
 from .scale_choice import Probe, choose_working_scale, probe_scales, probe_settles
 from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights

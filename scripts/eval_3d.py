@@ -56,8 +56,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from detector.coco_format import read_ellipse_coco_set
+from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections
 from eval.detector_eval import command_line, sha256_prefix

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector.config import ModelConfig
 from detector.flip_tta import UNPAIRED_SCORE, fuse_flip_pair, mirror_detections
+from detector.inference import EllipseDetector
 from quadric_slam.ellipse import abs_angle_difference, ellipse_from_center_and_shape, ellipse_shape_matrix
-from tests.detector.test_native_scale import blob_detector, disc_image
+from tests.detector.test_native_scale import BlobDetector, blob_detector, disc_image
 
 
 def dets(ellipses, scores, sigmas=True) -> dict:
@@ -97,12 +100,6 @@ def test_predict_with_flip_commutes_with_mirroring_the_image():
 
 
 def test_flip_on_a_fixed_size_model_maps_back_to_the_input_pixels():
-    import torch
-
-    from detector.config import ModelConfig
-    from detector.inference import EllipseDetector
-    from tests.detector.test_native_scale import BlobDetector
-
     det = EllipseDetector(BlobDetector(), ModelConfig(image_size=128), torch.device("cpu"))
     img = disc_image(256, 192, [(60, 70, 16), (180, 120, 20)])
     plain = det.predict([img])[0]

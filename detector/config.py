@@ -127,6 +127,10 @@ class ModelConfig:
     # in the decoded ellipse (detector.heads.EllipseHead, detector.angle_vector)
     angle_vector_head: bool = False
     angle_vector_loss_weight: float = 1.0
+    # beyond the paper: a second-stage re-scorer of the final detections (a small CNN over their
+    # refined region features, adding a correction to the classifier's logit); fitted on the frozen
+    # detector by scripts/fit_rescorer.py, left unchanged by `detector train` (detector.rescoring)
+    rescoring_head: bool = False
     # inference
     # score = sigmoid(z - score_logit_shift), z the classifier's object-vs-background logit margin:
     # a calibration fitted after training (eval.score_calibration) so that 0.5 is the F1-best

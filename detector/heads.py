@@ -175,3 +175,30 @@ class EllipseHead(nn.Module):
         cls_in = torch.cat([f_c, f_e], dim=1) if self.concat_ellipse_features else f_c
         out["class_logits"] = self.cls_score(cls_in)
         return out
+
+
+class RescoringHead(nn.Module):
+    """Second-stage re-scorer of final detections (beyond the paper; :mod:`detector.rescoring`).
+
+    Input: the ellipse stage's two RoIs over the (zero-padded) square Q of each detection, the 7x7
+    f_r and the 14x14 map average-pooled to 7x7, stacked to ``(N, 2C, 7, 7)`` (:meth:`inputs`).
+    Two 3x3 conv layers and an MLP give a logit correction ``delta`` (N,), added to the
+    classifier's calibrated logit. The output layer starts at zero, so an unfitted head leaves
+    every score as it was.
+    """
+
+    def __init__(self, channels: int, width: int = 32, hidden: int = 128, roi_size: int = 7):
+        super().__init__()
+        self.net = nn.Sequential(conv_bn_relu(2 * channels, width), conv_bn_relu(width, width), nn.Flatten(1),
+                                 linear_bn_relu(width * roi_size * roi_size, hidden), nn.Dropout(0.3))
+        self.delta = nn.Linear(hidden, 1)
+        nn.init.zeros_(self.delta.weight)
+        nn.init.zeros_(self.delta.bias)
+
+    @staticmethod
+    def inputs(f14: Tensor, f7: Tensor) -> Tensor:
+        """``(N, 2C, 7, 7)``: f_r beside the 14x14 RoI average-pooled to its size."""
+        return torch.cat([f7, F.adaptive_avg_pool2d(f14, f7.shape[-2:])], dim=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.delta(self.net(x))[:, 0]

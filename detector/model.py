@@ -31,7 +31,7 @@ from .angle_vector import with_vector_angle
 from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
-from .heads import EllipseHead, RefinementBoxHead
+from .heads import EllipseHead, RefinementBoxHead, RescoringHead
 from .losses import (angle_vector_loss, ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss,
                      occlusion_loss)
 from .targets import check_targets
@@ -98,14 +98,16 @@ class EllipseRoIHeads(RoIHeads):
                  ellipse_head: EllipseHead, coder: EllipseCoder, *, refine_region: bool, angle_rectification: bool,
                  ellipse_loss_weight: float, occlusion_loss_weight: float, score_logit_shift: float,
                  box_batch_size_per_image: int, score_thresh: float, nms_thresh: float, detections_per_img: int,
-                 angle_vector_loss_weight: float = 1.0):
+                 angle_vector_loss_weight: float = 1.0, rescorer: RescoringHead | None = None):
         """``box_roi_pool`` / ``box_head``: the feature-region refinement on the proposals' RoIs;
         ``square_pool``: RoIAlign over the extended squares Q (or the resized boxes); ``coder``: the
         ellipse offsets (six, or five with delta_s held at 0). ``refine_region`` (R): the ellipse
         stage pools the refined visible box, else the proposal. ``angle_rectification``: rho of
         Eq. 10 in L_e. The loss weights multiply L_e, L_occl and the angle-vector loss of the head's
         optional doubled-angle readout (:mod:`detector.angle_vector`); ``score_logit_shift`` is the
-        calibration of the score sigmoid(z - shift); the rest are torchvision's RoIHeads settings."""
+        calibration of the score sigmoid(z - shift); ``rescorer``: the optional second-stage re-scorer
+        of the final detections (score sigmoid(z - shift + delta), :mod:`detector.rescoring`); the rest
+        are torchvision's RoIHeads settings."""
         super().__init__(box_roi_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
                          batch_size_per_image=box_batch_size_per_image, positive_fraction=0.25,
                          bbox_reg_weights=None, score_thresh=score_thresh, nms_thresh=nms_thresh,
@@ -119,6 +121,10 @@ class EllipseRoIHeads(RoIHeads):
         self.occlusion_loss_weight = float(occlusion_loss_weight)
         self.angle_vector_loss_weight = float(angle_vector_loss_weight)
         self.score_logit_shift = float(score_logit_shift)
+        self.rescorer = rescorer
+        # True: each detection dict also carries its re-scorer input and its logit before the
+        # correction (``rescoring_inputs`` (N, 2C, 7, 7), ``base_logits`` (N,)), for fitting the re-scorer
+        self.record_rescoring_inputs = False
 
     @classmethod
     def from_config(cls, config: ModelConfig, channels: int, featmap_names: list[str]) -> "EllipseRoIHeads":
@@ -134,7 +140,8 @@ class EllipseRoIHeads(RoIHeads):
                    occlusion_loss_weight=config.occlusion_loss_weight, score_logit_shift=config.score_logit_shift,
                    box_batch_size_per_image=config.box_batch_size_per_image, score_thresh=config.score_thresh,
                    nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
-                   angle_vector_loss_weight=config.angle_vector_loss_weight)
+                   angle_vector_loss_weight=config.angle_vector_loss_weight,
+                   rescorer=RescoringHead(channels) if config.rescoring_head else None)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
                       image_shapes: list[tuple[int, int]]) -> list[Tensor]:
@@ -191,13 +198,16 @@ class EllipseRoIHeads(RoIHeads):
                 resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
                 losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n, term_mask)
             return [], losses
-        return self.postprocess(out, refined, regions, squares), {}
+        return self.postprocess(out, refined, regions, squares, f14, f7), {}
 
     def postprocess(self, out: dict[str, Tensor], refined: list[Tensor], regions: list[Tensor],
-                    squares: Tensor) -> list[dict[str, Tensor]]:
+                    squares: Tensor, f14: Tensor, f7: Tensor) -> list[dict[str, Tensor]]:
+        """Per image: the detections above ``score_thresh`` after NMS (by the classifier's score), at
+        most ``detections_per_img``; with a re-scorer their scores are then its corrected ones."""
         logits = out["class_logits"]
         # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
-        scores = torch.sigmoid(logits[:, 1] - logits[:, 0] - self.score_logit_shift)
+        z = logits[:, 1] - logits[:, 0] - self.score_logit_shift
+        scores = torch.sigmoid(z)
         offsets = out["offsets"]
         if "angle_vector" in out:  # the doubled-angle readout gives Theta (detector.angle_vector)
             offsets = with_vector_angle(offsets, out["angle_vector"])
@@ -215,6 +225,13 @@ class EllipseRoIHeads(RoIHeads):
             keep = keep[: self.detections_per_img]
             det = {"boxes": boxes[keep], "scores": sc[keep], "ellipses": el[keep],
                    "labels": torch.ones(len(keep), dtype=torch.int64, device=boxes.device)}
+            if self.rescorer is not None or self.record_rescoring_inputs:
+                idx = keep + sl.start
+                x = RescoringHead.inputs(f14[idx], f7[idx])
+                if self.record_rescoring_inputs:
+                    det["rescoring_inputs"], det["base_logits"] = x, z[idx]
+                if self.rescorer is not None and len(idx):
+                    det["scores"] = torch.sigmoid(z[idx] + self.rescorer(x).to(z.dtype))
             if sigmas is not None:
                 det["sigmas"] = sigmas[sl][keep]
             results.append(det)

@@ -1,0 +1,165 @@
+"""Fit the second-stage re-scorer (detector.rescoring) of an Ellipse R-CNN on its frozen features.
+
+    .venv/bin/python scripts/fit_rescorer.py --weights detector/weights/fruit.safetensors \
+        --train-set data/fruit/train/annotations.json --train-set data/fruit_dr/train/annotations.json \
+        --train-set ../shared/data/real/acfr_apples/train/annotations.json \
+        --train-set ../shared/data/real/pear640/train/annotations.json \
+        --out runs/rescorer/fruit.safetensors [--jitters 1,0,3] [--epochs 3] [--cache-dir runs/rescorer/cache] \
+        [--eval-set ../shared/data/real/acfr_apples/val/annotations.json ...]
+
+Each training image is run through the frozen detector at the scale that brings its median object to
+the model's ``fruit_px``, times each of ``--jitters`` (0: one drawn log-uniformly from [0.7, 1.4]);
+its final detections, labelled as the evaluation matches them, train a fresh
+:class:`detector.heads.RescoringHead` (every set weighted equally). The output is the input model
+with ``rescoring_head`` on and the fitted head; every other tensor and the rest of its config are
+kept (recalibrate its scores afterwards: ``python -m eval calibrate-scores``). ``--cache-dir`` keeps
+each set's collected detections (one file per set and jitter, keyed by the weights), so sets can be collected by
+separate processes (``--collect-only``) and a refit is quick. Use training sets only: validation
+splits judge the result; ``--eval-set`` prints, per validation set (at jitter 1), the detection AP at
+IoU 0.5 and the best F1 before and after.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from detector.dataset import read_ellipse_coco  # noqa: E402
+from detector.heads import RescoringHead  # noqa: E402
+from detector.rescoring import RescoringSamples, collect_samples, fit_rescorer  # noqa: E402
+from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
+from quadric_slam.detection_metrics import average_precision  # noqa: E402
+from quadric_slam.errors import InputError, run_command  # noqa: E402
+from quadric_slam.scene_io import file_sha256  # noqa: E402
+
+HEAD = "roi_heads.rescorer"
+
+
+def parse_jitters(text: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise InputError("--jitters", None, None, f"expected comma-separated numbers, got {text!r}") from None
+    if not out or any(not (j == 0 or 0.1 <= j <= 10) for j in out):
+        raise InputError("--jitters", None, None, f"each jitter must be 0 (random) or in [0.1, 10], got {text!r}")
+    return out
+
+
+def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], max_images: int | None,
+                cache_dir: Path | None, weights_sha: str) -> RescoringSamples:
+    """One set's samples at each jitter, each from ``cache_dir`` when collected before with the same
+    weights, set, jitter and place in the list (a random jitter draws from a seed of its place)."""
+    where = Path(path).resolve().parent
+    records = None
+    parts = []
+    for k, jitter in enumerate(jitters):
+        key = hashlib.sha256(f"{weights_sha}|{Path(path).resolve()}|{jitter}|{k}|{max_images}".encode()).hexdigest()
+        cached = cache_dir / f"{where.parent.name}_{where.name}_j{jitter:g}_{key[:12]}.pt" if cache_dir else None
+        if cached is not None and cached.exists():
+            parts.append(RescoringSamples(**torch.load(cached)))
+            continue
+        if records is None:
+            records = read_ellipse_coco(path, require_ellipse=False)[:max_images]
+        samples = collect_samples(model, records, fruit_px, (jitter,), np.random.default_rng(k))
+        if cached is not None:
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            tmp = cached.with_suffix(".tmp")
+            torch.save(dataclasses.asdict(samples), tmp)
+            tmp.replace(cached)
+        parts.append(samples)
+    return RescoringSamples(torch.cat([p.inputs for p in parts]), torch.cat([p.base_logits for p in parts]),
+                            torch.cat([p.labels for p in parts]), sum(p.n_gt for p in parts))
+
+
+def ranking_summary(scores: np.ndarray, labels: np.ndarray, n_gt: int) -> str:
+    """AP at IoU 0.5 and the best F1 over score thresholds (both in percent) of pooled detections."""
+    order = np.argsort(-scores, kind="mergesort")
+    tp = np.cumsum(labels[order])
+    precision = tp / np.arange(1, len(tp) + 1)
+    recall = tp / max(n_gt, 1)
+    f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+    best = int(np.argmax(f1)) if len(f1) else 0
+    ap = 100 * average_precision(scores, labels, n_gt)
+    thr = float(scores[order][best]) if len(f1) else float("nan")
+    return f"AP50 {ap:.1f}, best F1 {100 * (f1[best] if len(f1) else 0):.1f} (score >= {thr:.2f})"
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    torch.manual_seed(args.seed)
+    jitters = parse_jitters(args.jitters)
+    weights = load_weights(args.weights)
+    config = weights.config
+    if config.image_size != 0:
+        raise InputError(str(args.weights), None, "model.image_size", "the re-scorer is fitted on native-scale models")
+    model, _, _ = build_model_from_weights(args.weights)
+    model = model.float().eval()
+    model.roi_heads.rescorer = None  # the base logits and the labels come from the classifier alone
+    sha = file_sha256(args.weights)
+    cache = Path(args.cache_dir) if args.cache_dir else None
+    fruit_px = float(config.fruit_px)
+    sets = []
+    for path in args.train_set:
+        s = samples_for(model, path, fruit_px, jitters, args.max_images, cache, sha)
+        print(f"{path}: {len(s.labels)} detections, {int(s.labels.sum())} true, {s.n_gt} objects", file=sys.stderr)
+        sets.append(s)
+    if args.collect_only:
+        return 0
+    head = RescoringHead(config.fpn_channels)
+    losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed)
+    print("epoch losses: " + ", ".join(f"{v:.4f}" for v in losses), file=sys.stderr)
+    state = dict(weights.state_dict)
+    dtype = state["roi_heads.ellipse_head.cls_score.weight"].dtype
+    for k, v in head.state_dict().items():
+        state[f"{HEAD}.{k}"] = v.to(dtype) if v.is_floating_point() else v
+    new_config = dataclasses.replace(config, rescoring_head=True)
+    meta = {**weights.metadata, "rescorer_fit": {
+        "from": str(args.weights), "from_sha256": sha, "train_sets": list(args.train_set),
+        "detections": int(sum(len(s.labels) for s in sets)), "jitters": list(jitters), "epochs": args.epochs,
+        "lr": args.lr, "seed": args.seed, "epoch_losses": [round(v, 5) for v in losses],
+        "command": "python scripts/fit_rescorer.py " + " ".join(sys.argv[1:])}}
+    save_weights(args.out, state, new_config, meta)
+    print(f"wrote {args.out} (re-scorer fitted on {meta['rescorer_fit']['detections']} detections)")
+    for path in args.eval_set or []:
+        s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha)
+        labels = s.labels.numpy()
+        with torch.no_grad():
+            after = torch.sigmoid(s.base_logits + head(s.inputs.float())).numpy()
+        before = torch.sigmoid(s.base_logits).numpy()
+        print(f"{path}: before: {ranking_summary(before, labels, s.n_gt)}; "
+              f"after: {ranking_summary(after, labels, s.n_gt)}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--weights", required=True, help="a native-scale Ellipse R-CNN weights file")
+    p.add_argument("--train-set", action="append", required=True, help="COCO+ellipse annotations (repeatable)")
+    p.add_argument("--out", help="the weights file to write (with its .json)")
+    p.add_argument("--jitters", default="1,0,3",
+                   help="scale jitters per image, 0 = random in [0.7, 1.4] (default 1,0,3)")
+    p.add_argument("--epochs", type=int, default=3, help="passes over the detections (default 3)")
+    p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", help="keep each set's collected detections here")
+    p.add_argument("--collect-only", action="store_true", help="collect (into --cache-dir) and stop")
+    p.add_argument("--eval-set", action="append", default=None, help="validation annotations to report on")
+    p.add_argument("--max-images", type=int, default=None, help="use at most this many images of each set")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    args = p.parse_args(argv)
+    if not args.collect_only and not args.out:
+        p.error("--out is required unless --collect-only")
+    if args.collect_only and not args.cache_dir:
+        p.error("--collect-only needs --cache-dir")
+    return run_command("fit_rescorer", lambda: run(args), error_prefix="fit_rescorer: error: ")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

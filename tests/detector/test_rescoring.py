@@ -1,0 +1,117 @@
+"""The second-stage re-scorer: its labels, its neutral start, its fit, the model's use of it and the
+fitting script on a tiny set (only the scores of the detections may change)."""
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from detector.heads import RescoringHead
+from detector.model import build_model
+from detector.rescoring import RescoringSamples, detections_with_inputs, fit_rescorer, label_detections
+from detector.weights_io import build_model_from_weights, load_weights, save_weights
+
+from .test_model import FAST, draw_scene
+from .tiny_coco import write_tiny_coco
+
+ROOT = Path(__file__).resolve().parents[2]
+NATIVE = replace(FAST, image_size=0, score_thresh=0.0, fruit_px=36.0)
+
+
+def test_labels_match_whole_ellipses_by_their_box_and_box_only_objects_by_the_visible_box():
+    nan = np.full(5, np.nan)
+    gt_e = np.array([[50, 50, 20, 20, 0.0], nan])
+    gt_b = np.array([[40, 40, 60, 60], [100, 100, 140, 120.0]])  # the first's visible box is its upper part
+    pred_e = np.array([[50, 50, 20, 20, 0.0],  # the whole circle: matches GT 0 (its box is the circle's)
+                       [51, 50, 20, 20, 0.0],  # a duplicate of it, lower score: a false positive
+                       [120, 110, 40, 40, 0.0],  # ellipse far too big for GT 1, but its visible box fits
+                       [50, 50, 8, 8, 0.0]])  # only the visible part: its box misses the whole circle's
+    pred_b = np.array([[40, 40, 60, 60], [40, 40, 60, 60], [100, 100, 140, 120], [0, 0, 5, 5.0]])
+    scores = np.array([0.9, 0.8, 0.7, 0.95])
+    assert label_detections(scores, pred_e, pred_b, gt_e, gt_b).tolist() == [True, False, True, False]
+    assert label_detections(np.zeros(0), np.zeros((0, 5)), np.zeros((0, 4)), gt_e, gt_b).tolist() == []
+    assert label_detections(scores, pred_e, pred_b, np.zeros((0, 5)), np.zeros((0, 4))).tolist() == [False] * 4
+
+
+def test_an_unfitted_rescorer_leaves_every_detection_as_it_was():
+    torch.manual_seed(0)
+    base = build_model(NATIVE).eval()
+    with_head = build_model(replace(NATIVE, rescoring_head=True)).eval()
+    missing = with_head.load_state_dict(base.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("roi_heads.rescorer.") for k in missing)
+    image, _ = draw_scene(0)
+    with torch.no_grad():
+        d0, d1 = base([image])[0], with_head([image])[0]
+    assert len(d0["scores"]) > 0
+    for k in ("scores", "boxes", "ellipses"):
+        assert torch.allclose(d0[k], d1[k], atol=1e-6), k
+
+
+def test_a_fitted_rescorer_changes_scores_only_and_records_its_inputs():
+    torch.manual_seed(1)
+    model = build_model(replace(NATIVE, rescoring_head=True)).eval()
+    with torch.no_grad():
+        model.roi_heads.rescorer.delta.bias.fill_(1.5)  # every logit up by 1.5
+    image, _ = draw_scene(2)
+    model.roi_heads.rescorer, head = None, model.roi_heads.rescorer
+    plain = detections_with_inputs(model, (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+    model.roi_heads.rescorer = head
+    raised = detections_with_inputs(model, (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+    assert not model.roi_heads.record_rescoring_inputs  # switched off again
+    assert len(plain["scores"]) > 0
+    x = plain["rescoring_inputs"]
+    assert x.shape == (len(plain["scores"]), 2 * NATIVE.fpn_channels, 7, 7)
+    assert torch.allclose(torch.sigmoid(plain["base_logits"]), plain["scores"], atol=1e-6)
+    assert torch.allclose(raised["scores"], torch.sigmoid(plain["base_logits"] + 1.5), atol=1e-5)
+    assert torch.equal(raised["boxes"], plain["boxes"]) and torch.equal(raised["ellipses"], plain["ellipses"])
+
+
+def test_fit_learns_a_correction_that_the_features_carry_and_weighs_sets_equally():
+    g = torch.Generator().manual_seed(0)
+
+    def samples(n: int, informative: bool) -> RescoringSamples:
+        labels = torch.rand(n, generator=g) < 0.4
+        x = torch.randn(n, 8, 7, 7, generator=g)
+        if informative:
+            x[:, 0] += 2.0 * labels[:, None, None].float() - 1.0  # channel 0 says which are true
+        return RescoringSamples(x.half(), torch.zeros(n), labels, int(labels.sum()))
+
+    good = samples(600, True)
+    head = RescoringHead(4)
+    losses = fit_rescorer(head, [good, samples(60, False)], epochs=6, lr=3e-3)
+    assert losses[-1] < losses[0]
+    with torch.no_grad():
+        p = torch.sigmoid(head(good.inputs.float()))
+    auc = (p[good.labels][:, None] > p[~good.labels][None, :]).float().mean()
+    assert float(auc) > 0.95
+
+
+def test_fit_script_adds_the_head_and_changes_only_the_scores(tmp_path):
+    torch.manual_seed(0)
+    src = tmp_path / "model.safetensors"
+    save_weights(src, build_model(NATIVE).eval(), NATIVE, {"note": "kept"})
+    ann = write_tiny_coco(tmp_path / "set", 6, seed=3)
+    out = tmp_path / "fitted.safetensors"
+    cmd = [sys.executable, str(ROOT / "scripts" / "fit_rescorer.py"), "--weights", str(src), "--train-set", str(ann),
+           "--out", str(out), "--epochs", "2", "--cache-dir", str(tmp_path / "cache"), "--eval-set", str(ann)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "before: AP50" in r.stdout and "after: AP50" in r.stdout
+    before, after = load_weights(src), load_weights(out)
+    assert after.config == replace(before.config, rescoring_head=True)
+    assert after.metadata["note"] == "kept" and after.metadata["rescorer_fit"]["detections"] > 0
+    assert all(k.startswith("roi_heads.rescorer.") for k in set(after.state_dict) - set(before.state_dict))
+    assert all(torch.equal(before.state_dict[k], after.state_dict[k]) for k in before.state_dict)
+    # one file per jitter (1, 0 and 3); the eval set, the same file at jitter 1, reuses the first
+    assert len(list((tmp_path / "cache").glob("*.pt"))) == 3
+    image, _ = draw_scene(1)
+    with torch.no_grad():
+        d0 = build_model_from_weights(src)[0]([image])[0]
+        d1 = build_model_from_weights(out)[0]([image])[0]
+    assert torch.equal(d0["boxes"], d1["boxes"]) and torch.allclose(d0["ellipses"], d1["ellipses"])
+    assert not torch.allclose(d0["scores"], d1["scores"])
+    # bad jitters: one line naming the option, nothing written
+    bad = subprocess.run(cmd[:-4] + ["--jitters", "1,x"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "--jitters" in bad.stderr and "Traceback" not in bad.stderr

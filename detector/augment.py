@@ -68,7 +68,7 @@ class Sample:
     angle_known: np.ndarray | None = None  # (N,) bool: orientation defined (False for circles); None = all
 
 
-def _transform_known_ellipses(ellipses: np.ndarray, a: np.ndarray) -> np.ndarray:
+def transform_known_ellipses(ellipses: np.ndarray, a: np.ndarray) -> np.ndarray:
     """:func:`transform_ellipses` on the finite rows; NaN rows (box-only objects) stay NaN."""
     e = np.asarray(ellipses, float).reshape(-1, 5)
     ok = np.isfinite(e).all(axis=1)
@@ -228,7 +228,7 @@ def apply_affine(sample: Sample, a: np.ndarray, dst_w: int, dst_h: int,
     else:
         image = cv2.warpAffine(sample.image, a, (dst_w, dst_h), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=(p.fill,) * 3)
-    ellipses = _transform_known_ellipses(sample.ellipses, a)
+    ellipses = transform_known_ellipses(sample.ellipses, a)
     det = abs(np.linalg.det(a[:, :2]))
     if sample.masks is not None and len(sample.ellipses):
         masks = sample.masks.copy() if identity else _warp_masks(sample.masks, a, dst_w, dst_h)

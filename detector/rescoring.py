@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from quadric_slam.detection_metrics import Criteria, box_iou_matrix, match_sorted_detections
 from quadric_slam.ellipse import ellipse_bbox
 
+from .augment import resize_affine, transform_box_corners, transform_known_ellipses
 from .dataset import ImageRecord, image_to_tensor
 from .heads import RescoringHead
 from .image_io import read_image_rgb
@@ -91,19 +92,17 @@ def collect_samples(model: torch.nn.Module, records: list[ImageRecord], fruit_px
     xs, zs, labels, n_gt = [], [], [], 0
     for rec in records:
         image = read_image_rgb(rec.path)
+        h, w = image.shape[:2]
         d = object_diameters(rec.boxes, rec.ellipses) if len(rec.boxes) else np.zeros(0)
         base = fruit_px / (float(np.median(d)) if len(d) else set_median)
         for j in jitters:
             s = base * (j if j > 0 else math.exp(rng.uniform(math.log(0.7), math.log(1.4))))
-            h, w = image.shape[:2]
             size = (max(16, int(round(w * s))), max(16, int(round(h * s))))
-            sx, sy = size[0] / w, size[1] / h
             scaled = cv2.resize(image, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
             det = detections_with_inputs(model, scaled)
-            gt_e = rec.ellipses.astype(float).reshape(-1, 5).copy()
-            gt_e[:, [0, 2, 3]] *= np.array([sx, math.sqrt(sx * sy), math.sqrt(sx * sy)])
-            gt_e[:, 1] *= sy
-            gt_b = rec.boxes.astype(float).reshape(-1, 4) * np.array([sx, sy, sx, sy])
+            to_scaled = resize_affine(w, h, *size)  # cv2.resize's map, pixel centres at integers
+            gt_e = transform_known_ellipses(rec.ellipses, to_scaled)
+            gt_b = transform_box_corners(rec.boxes, to_scaled)
             lab = label_detections(det["scores"].float().numpy(), det["ellipses"].float().numpy(),
                                    det["boxes"].float().numpy(), gt_e, gt_b)
             xs.append(det["rescoring_inputs"].half())

@@ -55,10 +55,11 @@ def test_a_fitted_rescorer_changes_scores_only_and_records_its_inputs():
     with torch.no_grad():
         model.roi_heads.rescorer.delta.bias.fill_(1.5)  # every logit up by 1.5
     image, _ = draw_scene(2)
+    rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     model.roi_heads.rescorer, head = None, model.roi_heads.rescorer
-    plain = detections_with_inputs(model, (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+    plain = detections_with_inputs(model, rgb)
     model.roi_heads.rescorer = head
-    raised = detections_with_inputs(model, (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+    raised = detections_with_inputs(model, rgb)
     assert not model.roi_heads.record_rescoring_inputs  # switched off again
     assert len(plain["scores"]) > 0
     x = plain["rescoring_inputs"]

@@ -131,6 +131,10 @@ class ModelConfig:
     # refined region features, adding a correction to the classifier's logit); fitted on the frozen
     # detector by scripts/fit_rescorer.py, left unchanged by `detector train` (detector.rescoring)
     rescoring_head: bool = False
+    # beyond the paper: a second-stage refinement of the final ellipses (a small CNN over the same
+    # region features and the ellipse in its square Q, moving its centre and scaling its axes); fitted
+    # on the frozen detector by scripts/fit_rescorer.py --head refiner (detector.ellipse_refinement)
+    ellipse_refiner_head: bool = False
     # inference
     # score = sigmoid(z - score_logit_shift), z the classifier's object-vs-background logit margin:
     # a calibration fitted after training (eval.score_calibration) so that 0.5 is the F1-best

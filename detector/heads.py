@@ -202,3 +202,27 @@ class RescoringHead(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.delta(self.net(x))[:, 0]
+
+
+class EllipseRefinerHead(nn.Module):
+    """Second-stage refinement of the final ellipses (beyond the paper; :mod:`detector.ellipse_refinement`).
+
+    Input: the same two RoIs as :class:`RescoringHead` (``(N, 2C, 7, 7)``, :meth:`RescoringHead.inputs`)
+    and each detection's ellipse expressed in its square Q (``(N, 6)``,
+    :func:`detector.ellipse_refinement.ellipse_code`). Two 3x3 conv layers and an MLP over the features,
+    joined by the code, give four corrections (N, 4): the centre shift in units of Q_l and the log
+    factors of the two semi-axes (each in the units of ``ellipse_refinement.CORRECTION_SCALES``). The
+    output layer starts at zero, so an unfitted head leaves every ellipse as it was.
+    """
+
+    def __init__(self, channels: int, width: int = 32, hidden: int = 128, roi_size: int = 7, code_dim: int = 6):
+        super().__init__()
+        self.net = nn.Sequential(conv_bn_relu(2 * channels, width), conv_bn_relu(width, width), nn.Flatten(1),
+                                 linear_bn_relu(width * roi_size * roi_size, hidden))
+        self.joint = linear_bn_relu(hidden + code_dim, hidden)
+        self.corrections = nn.Linear(hidden, 4)
+        nn.init.zeros_(self.corrections.weight)
+        nn.init.zeros_(self.corrections.bias)
+
+    def forward(self, x: Tensor, code: Tensor) -> Tensor:
+        return self.corrections(self.joint(torch.cat([self.net(x), code.to(x.dtype)], dim=1)))

@@ -30,8 +30,9 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 from .angle_vector import with_vector_angle
 from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
+from .ellipse_refinement import ellipse_code, refine_ellipses
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
-from .heads import EllipseHead, RefinementBoxHead, RescoringHead
+from .heads import EllipseHead, EllipseRefinerHead, RefinementBoxHead, RescoringHead
 from .losses import (angle_vector_loss, ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss,
                      occlusion_loss)
 from .targets import check_targets
@@ -98,7 +99,8 @@ class EllipseRoIHeads(RoIHeads):
                  ellipse_head: EllipseHead, coder: EllipseCoder, *, refine_region: bool, angle_rectification: bool,
                  ellipse_loss_weight: float, occlusion_loss_weight: float, score_logit_shift: float,
                  box_batch_size_per_image: int, score_thresh: float, nms_thresh: float, detections_per_img: int,
-                 angle_vector_loss_weight: float = 1.0, rescorer: RescoringHead | None = None):
+                 angle_vector_loss_weight: float = 1.0, rescorer: RescoringHead | None = None,
+                 refiner: EllipseRefinerHead | None = None):
         """``box_roi_pool`` / ``box_head``: the feature-region refinement on the proposals' RoIs;
         ``square_pool``: RoIAlign over the extended squares Q (or the resized boxes); ``coder``: the
         ellipse offsets (six, or five with delta_s held at 0). ``refine_region`` (R): the ellipse
@@ -106,8 +108,9 @@ class EllipseRoIHeads(RoIHeads):
         Eq. 10 in L_e. The loss weights multiply L_e, L_occl and the angle-vector loss of the head's
         optional doubled-angle readout (:mod:`detector.angle_vector`); ``score_logit_shift`` is the
         calibration of the score sigmoid(z - shift); ``rescorer``: the optional second-stage re-scorer
-        of the final detections (score sigmoid(z - shift + delta), :mod:`detector.rescoring`); the rest
-        are torchvision's RoIHeads settings."""
+        of the final detections (score sigmoid(z - shift + delta), :mod:`detector.rescoring`); ``refiner``:
+        the optional second-stage refinement of their ellipses (:mod:`detector.ellipse_refinement`); the
+        rest are torchvision's RoIHeads settings."""
         super().__init__(box_roi_pool, box_head, None, fg_iou_thresh=0.5, bg_iou_thresh=0.5,
                          batch_size_per_image=box_batch_size_per_image, positive_fraction=0.25,
                          bbox_reg_weights=None, score_thresh=score_thresh, nms_thresh=nms_thresh,
@@ -122,8 +125,10 @@ class EllipseRoIHeads(RoIHeads):
         self.angle_vector_loss_weight = float(angle_vector_loss_weight)
         self.score_logit_shift = float(score_logit_shift)
         self.rescorer = rescorer
-        # True: each detection dict also carries its re-scorer input and its logit before the
-        # correction (``rescoring_inputs`` (N, 2C, 7, 7), ``base_logits`` (N,)), for fitting the re-scorer
+        self.refiner = refiner
+        # True: each detection dict also carries the second-stage heads' input, its logit before the
+        # correction and its square Q (``rescoring_inputs`` (N, 2C, 7, 7), ``base_logits`` (N,),
+        # ``squares`` (N, 3)), for fitting the re-scorer and the refiner
         self.record_rescoring_inputs = False
 
     @classmethod
@@ -141,7 +146,8 @@ class EllipseRoIHeads(RoIHeads):
                    box_batch_size_per_image=config.box_batch_size_per_image, score_thresh=config.score_thresh,
                    nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
                    angle_vector_loss_weight=config.angle_vector_loss_weight,
-                   rescorer=RescoringHead(channels) if config.rescoring_head else None)
+                   rescorer=RescoringHead(channels) if config.rescoring_head else None,
+                   refiner=EllipseRefinerHead(channels) if config.ellipse_refiner_head else None)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
                       image_shapes: list[tuple[int, int]]) -> list[Tensor]:
@@ -203,7 +209,8 @@ class EllipseRoIHeads(RoIHeads):
     def postprocess(self, out: dict[str, Tensor], refined: list[Tensor], regions: list[Tensor],
                     squares: Tensor, f14: Tensor, f7: Tensor) -> list[dict[str, Tensor]]:
         """Per image: the detections above ``score_thresh`` after NMS (by the classifier's score), at
-        most ``detections_per_img``; with a re-scorer their scores are then its corrected ones."""
+        most ``detections_per_img``; with a re-scorer their scores are then its corrected ones, with a
+        refiner their ellipses its refined ones."""
         logits = out["class_logits"]
         # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
         z = logits[:, 1] - logits[:, 0] - self.score_logit_shift
@@ -225,13 +232,16 @@ class EllipseRoIHeads(RoIHeads):
             keep = keep[: self.detections_per_img]
             det = {"boxes": boxes[keep], "scores": sc[keep], "ellipses": el[keep],
                    "labels": torch.ones(len(keep), dtype=torch.int64, device=boxes.device)}
-            if self.rescorer is not None or self.record_rescoring_inputs:
+            if self.rescorer is not None or self.refiner is not None or self.record_rescoring_inputs:
                 idx = keep + sl.start
                 x = RescoringHead.inputs(f14[idx], f7[idx])
                 if self.record_rescoring_inputs:
-                    det["rescoring_inputs"], det["base_logits"] = x, z[idx]
+                    det["rescoring_inputs"], det["base_logits"], det["squares"] = x, z[idx], squares[idx]
                 if self.rescorer is not None and len(idx):
                     det["scores"] = torch.sigmoid(z[idx] + self.rescorer(x).to(z.dtype))
+                if self.refiner is not None and len(idx):
+                    q = squares[idx]
+                    det["ellipses"] = refine_ellipses(el[keep], q, self.refiner(x, ellipse_code(el[keep], q)))
             if sigmas is not None:
                 det["sigmas"] = sigmas[sl][keep]
             results.append(det)

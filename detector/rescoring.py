@@ -32,6 +32,7 @@ from quadric_slam.ellipse import ellipse_bbox
 
 from .augment import resize_affine, transform_box_corners, transform_known_ellipses
 from .dataset import ImageRecord, image_to_tensor
+from .ellipse_refinement import ellipse_code, select_refinement_targets
 from .heads import RescoringHead
 from .image_io import read_image_rgb
 from .mixed_data import object_diameters
@@ -42,12 +43,16 @@ MATCH_IOU = 0.5
 
 @dataclass
 class RescoringSamples:
-    """Final detections of a frozen detector with what the re-scorer needs to learn from them."""
+    """Final detections of a frozen detector with what the second-stage heads (the re-scorer and the
+    refiner, :mod:`detector.ellipse_refinement`) need to learn from them."""
 
     inputs: torch.Tensor  # (N, 2C, 7, 7) float16: RescoringHead.inputs of each detection
     base_logits: torch.Tensor  # (N,) float32: the classifier's calibrated logit z - shift
     labels: torch.Tensor  # (N,) bool: a true positive under the evaluation's matching
     n_gt: int  # objects in the images (the recall's denominator)
+    codes: torch.Tensor | None = None  # (N, 6) float32: the ellipse in its square Q (ellipse_code)
+    targets: torch.Tensor | None = None  # (N, 4) float32: refinement targets, NaN rows: none
+    gt_radii: torch.Tensor | None = None  # (N,) float32: sqrt(a b) of the target's GT over Q_l, NaN: none
 
 
 def label_detections(scores: np.ndarray, pred_ellipses: np.ndarray, pred_boxes: np.ndarray,
@@ -85,11 +90,12 @@ def collect_samples(model: torch.nn.Module, records: list[ImageRecord], fruit_px
                     jitters: tuple[float, ...] = (1.0,), rng: np.random.Generator | None = None) -> RescoringSamples:
     """Run the frozen ``model`` on every record at ``fruit_px / median object diameter`` of the set
     times each of ``jitters`` (a jitter 0 draws one log-uniformly from [0.7, 1.4] with ``rng``) and
-    label its final detections (:func:`label_detections`)."""
+    label its final detections (:func:`label_detections`) and give each its refinement target, if any
+    (:func:`detector.ellipse_refinement.select_refinement_targets`)."""
     rng = rng or np.random.default_rng(0)
     diam = [object_diameters(r.boxes, r.ellipses) for r in records if len(r.boxes)]
     set_median = float(np.median(np.concatenate(diam))) if diam else fruit_px
-    xs, zs, labels, n_gt = [], [], [], 0
+    xs, zs, labels, codes, targets, radii, n_gt = [], [], [], [], [], [], 0
     for rec in records:
         image = read_image_rgb(rec.path)
         h, w = image.shape[:2]
@@ -105,11 +111,17 @@ def collect_samples(model: torch.nn.Module, records: list[ImageRecord], fruit_px
             gt_b = transform_box_corners(rec.boxes, to_scaled)
             lab = label_detections(det["scores"].float().numpy(), det["ellipses"].float().numpy(),
                                    det["boxes"].float().numpy(), gt_e, gt_b)
+            ell, squares = det["ellipses"].float(), det["squares"].float()
+            tgt, rad = select_refinement_targets(ell.numpy(), squares.numpy(), gt_e)
             xs.append(det["rescoring_inputs"].half())
             zs.append(det["base_logits"].float())
             labels.append(torch.from_numpy(lab))
+            codes.append(ellipse_code(ell, squares))
+            targets.append(torch.from_numpy(tgt).float())
+            radii.append(torch.from_numpy(rad).float())
             n_gt += len(rec.boxes)
-    return RescoringSamples(torch.cat(xs), torch.cat(zs), torch.cat(labels), n_gt)
+    return RescoringSamples(torch.cat(xs), torch.cat(zs), torch.cat(labels), n_gt, torch.cat(codes),
+                            torch.cat(targets), torch.cat(radii))
 
 
 def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int = 3, lr: float = 1e-3,

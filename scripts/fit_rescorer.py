@@ -1,4 +1,5 @@
-"""Fit the second-stage re-scorer (detector.rescoring) of an Ellipse R-CNN on its frozen features.
+"""Fit a second-stage head of an Ellipse R-CNN on its frozen features: the re-scorer (detector.rescoring)
+or, with ``--head refiner``, the refinement of the final ellipses (detector.ellipse_refinement).
 
     .venv/bin/python scripts/fit_rescorer.py --weights detector/weights/fruit.safetensors \
         --train-set data/fruit/train/annotations.json --train-set data/fruit_dr/train/annotations.json \
@@ -16,7 +17,12 @@ kept (recalibrate its scores afterwards: ``python -m eval calibrate-scores``). `
 each set's collected detections (one file per set and jitter, keyed by the weights), so sets can be collected by
 separate processes (``--collect-only``) and a refit is quick. Use training sets only: validation
 splits judge the result; ``--eval-set`` prints, per validation set (at jitter 1), the detection AP at
-IoU 0.5 and the best F1 before and after.
+IoU 0.5 and the best F1 before and after (for the refiner: the median centre error over the GT's
+radius and the mean ellipse-box IoU of the detections with a target, before and after).
+
+``--head refiner`` fits a fresh :class:`detector.heads.EllipseRefinerHead` on the detections with a
+refinement target (a GT ellipse at box IoU >= 0.4) and writes the model with ``ellipse_refiner_head``
+on; the re-scorer, if any, is kept. Both heads learn from the same collected detections (the same cache).
 """
 from __future__ import annotations
 
@@ -32,14 +38,18 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from detector.dataset import read_ellipse_coco  # noqa: E402
-from detector.heads import RescoringHead  # noqa: E402
+from detector.ellipse_refinement import CORRECTION_SCALES, fit_refiner  # noqa: E402
+from detector.heads import EllipseRefinerHead, RescoringHead  # noqa: E402
 from detector.rescoring import RescoringSamples, collect_samples, fit_rescorer  # noqa: E402
 from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
 from quadric_slam.detection_metrics import average_precision  # noqa: E402
 from quadric_slam.errors import InputError, run_command  # noqa: E402
 from quadric_slam.scene_io import file_sha256  # noqa: E402
 
-HEAD = "roi_heads.rescorer"
+#: the state-dict prefix and the config switch of each head
+HEADS = {"rescorer": ("roi_heads.rescorer", "rescoring_head"), "refiner": ("roi_heads.refiner", "ellipse_refiner_head")}
+#: bumped when the collected samples gain fields, so older cache files are not read
+CACHE_VERSION = 2
 
 
 def parse_jitters(text: str) -> tuple[float, ...]:
@@ -60,7 +70,8 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
     records = None
     parts = []
     for k, jitter in enumerate(jitters):
-        key = hashlib.sha256(f"{weights_sha}|{Path(path).resolve()}|{jitter}|{k}|{max_images}".encode()).hexdigest()
+        key = hashlib.sha256(f"v{CACHE_VERSION}|{weights_sha}|{Path(path).resolve()}|{jitter}|{k}|{max_images}"
+                             .encode()).hexdigest()
         cached = cache_dir / f"{where.parent.name}_{where.name}_j{jitter:g}_{key[:12]}.pt" if cache_dir else None
         if cached is not None and cached.exists():
             parts.append(RescoringSamples(**torch.load(cached)))
@@ -75,7 +86,43 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
             tmp.replace(cached)
         parts.append(samples)
     return RescoringSamples(torch.cat([p.inputs for p in parts]), torch.cat([p.base_logits for p in parts]),
-                            torch.cat([p.labels for p in parts]), sum(p.n_gt for p in parts))
+                            torch.cat([p.labels for p in parts]), sum(p.n_gt for p in parts),
+                            torch.cat([p.codes for p in parts]), torch.cat([p.targets for p in parts]),
+                            torch.cat([p.gt_radii for p in parts]))
+
+
+def refinement_rows(s: RescoringSamples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The samples' rows with a refinement target: inputs, codes, targets and GT radius over Q_l."""
+    has = torch.isfinite(s.targets).all(dim=1)
+    return s.inputs[has], s.codes[has], s.targets[has], s.gt_radii[has]
+
+
+def refinement_summary(head: EllipseRefinerHead, s: RescoringSamples) -> str:
+    """Median centre error over the GT radius and the mean box IoU of the ellipses, before and after."""
+    from detector.ellipse_refinement import refine_ellipses
+    from quadric_slam.detection_metrics import box_iou_matrix
+    from quadric_slam.ellipse import ellipse_bbox
+
+    x, code, t, r = refinement_rows(s)
+    if not len(t):
+        return "no detection with a target"
+    with torch.no_grad():
+        o = torch.cat([head(x[i:i + 1024].float(), code[i:i + 1024]) for i in range(0, len(t), 1024)])
+    # in the frame of Q (centre 0, side 1): the predicted ellipse from its code, the GT from the target
+    k = torch.tensor(CORRECTION_SCALES)
+    pred = torch.stack([code[:, 0], code[:, 1], 0.5 * code[:, 2].exp(), 0.5 * code[:, 3].exp(),
+                        0.5 * torch.atan2(code[:, 5], code[:, 4])], dim=1)
+    squares = torch.tensor([[0.0, 0.0, 1.0]]).expand(len(t), 3)
+    after = refine_ellipses(pred, squares, o)
+    gt_c = pred[:, :2] + t[:, :2] * k[:2]
+    err0 = (torch.linalg.norm(t[:, :2] * k[:2], dim=1) / r).median().item()
+    err1 = (torch.linalg.norm(after[:, :2] - gt_c, dim=1) / r).median().item()
+    gt_axes = pred[:, 2:4] * torch.exp(t[:, 2:4] * k[2:])
+    gt = torch.cat([gt_c, gt_axes, pred[:, 4:5]], dim=1).numpy()  # the GT's extents on the predicted axes
+    iou0 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(pred.numpy()), ellipse_bbox(gt)))))
+    iou1 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(after.numpy()), ellipse_bbox(gt)))))
+    return (f"{len(t)} detections with a target: median centre error / radius {err0:.4f} -> {err1:.4f}, "
+            f"mean box IoU {iou0:.4f} -> {iou1:.4f}")
 
 
 def ranking_summary(scores: np.ndarray, labels: np.ndarray, n_gt: int) -> str:
@@ -102,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
     model, _, _ = build_model_from_weights(args.weights)
     model = model.float().eval()
     model.roi_heads.rescorer = None  # the base logits and the labels come from the classifier alone
+    model.roi_heads.refiner = None  # the samples are the ellipse head's own ellipses
     sha = file_sha256(args.weights)
     cache = Path(args.cache_dir) if args.cache_dir else None
     fruit_px = float(config.fruit_px)
@@ -112,23 +160,37 @@ def run(args: argparse.Namespace) -> int:
         sets.append(s)
     if args.collect_only:
         return 0
-    head = RescoringHead(config.fpn_channels)
-    losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed)
+    prefix, switch = HEADS[args.head]
+    if args.head == "refiner":
+        head = EllipseRefinerHead(config.fpn_channels)
+        rows = [r for r in (refinement_rows(s)[:3] for s in sets) if len(r[2])]
+        if not rows:
+            raise InputError(", ".join(args.train_set), None, None,
+                             "no detection overlaps a GT ellipse enough to be a refinement sample")
+        losses = fit_refiner(head, rows, epochs=args.epochs, lr=args.lr, seed=args.seed)
+        n_fit = int(sum(len(r[2]) for r in rows))
+    else:
+        head = RescoringHead(config.fpn_channels)
+        losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed)
+        n_fit = int(sum(len(s.labels) for s in sets))
     print("epoch losses: " + ", ".join(f"{v:.4f}" for v in losses), file=sys.stderr)
-    state = dict(weights.state_dict)
+    state = {k: v for k, v in weights.state_dict.items() if not k.startswith(prefix + ".")}
     dtype = state["roi_heads.ellipse_head.cls_score.weight"].dtype
     for k, v in head.state_dict().items():
-        state[f"{HEAD}.{k}"] = v.to(dtype) if v.is_floating_point() else v
-    new_config = dataclasses.replace(config, rescoring_head=True)
-    meta = {**weights.metadata, "rescorer_fit": {
+        state[f"{prefix}.{k}"] = v.to(dtype) if v.is_floating_point() else v
+    new_config = dataclasses.replace(config, **{switch: True})
+    meta = {**weights.metadata, f"{args.head}_fit": {
         "from": str(args.weights), "from_sha256": sha, "train_sets": list(args.train_set),
-        "detections": int(sum(len(s.labels) for s in sets)), "jitters": list(jitters), "epochs": args.epochs,
+        "detections": n_fit, "jitters": list(jitters), "epochs": args.epochs,
         "lr": args.lr, "seed": args.seed, "epoch_losses": [round(v, 5) for v in losses],
         "command": "python scripts/fit_rescorer.py " + " ".join(sys.argv[1:])}}
     save_weights(args.out, state, new_config, meta)
-    print(f"wrote {args.out} (re-scorer fitted on {meta['rescorer_fit']['detections']} detections)")
+    print(f"wrote {args.out} ({args.head} fitted on {n_fit} detections)")
     for path in args.eval_set or []:
         s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha)
+        if args.head == "refiner":
+            print(f"{path}: {refinement_summary(head, s)}")
+            continue
         labels = s.labels.numpy()
         with torch.no_grad():
             after = torch.sigmoid(s.base_logits + head(s.inputs.float())).numpy()
@@ -141,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--weights", required=True, help="a native-scale Ellipse R-CNN weights file")
+    p.add_argument("--head", choices=sorted(HEADS), default="rescorer", help="which head to fit (default rescorer)")
     p.add_argument("--train-set", action="append", required=True, help="COCO+ellipse annotations (repeatable)")
     p.add_argument("--out", help="the weights file to write (with its .json)")
     p.add_argument("--jitters", default="1,0,3",

@@ -5,17 +5,18 @@ f_l, itself built on 16-channel reductions of the RoIs over Q (:class:`detector.
 As with the classifier (:mod:`detector.rescoring`), the RoIs carry more than that bottleneck passes.
 :class:`detector.heads.EllipseRefinerHead` reads the same two RoIs of each final detection (after NMS)
 and the detection's own ellipse in the frame of its square Q (:func:`ellipse_code`), and predicts a
-correction (:func:`refine_ellipses`): a shift of the centre in units of Q_l and log factors of the two
-semi-axes. The angle is left as the ellipse head (and its doubled-angle readout) gave it. Scores,
-visible boxes and 1-sigmas are not changed.
+correction (:func:`refine_ellipses`): a shift of the centre in units of Q_l, log factors of the two
+semi-axes and a turn of the axes. Scores, visible boxes and 1-sigmas are not changed.
 
 It is fitted on the frozen detector (``scripts/fit_rescorer.py --head refiner``) from the final
 detections of its own training images (:func:`detector.rescoring.collect_samples`). A detection is a
 sample when its ellipse's box overlaps a GT whole-object box at IoU >= :data:`MIN_SAMPLE_IOU`; its
 target (:func:`refinement_targets`) is the GT centre's offset and the GT's extents along the
 predicted axes (the support function ``sqrt(u^T M u)`` of its shape matrix M, so a circle's target
-is its radius on both axes and no angle is needed). Box-only objects give no target. The loss is a
-smooth L1 of the normalised corrections, every set weighted equally (:func:`fit_refiner`).
+is its radius on both axes), and the turn to the GT's axes where the GT is elongated (``b/a`` at most
+:data:`MAX_ROUND_RATIO`; a circle has no angle, and its turn is left out of the loss). Box-only
+objects give no target. The loss is a smooth L1 of the normalised corrections, every set weighted
+equally (:func:`fit_refiner`).
 """
 from __future__ import annotations
 
@@ -32,12 +33,14 @@ from .heads import EllipseRefinerHead
 
 #: a detection whose ellipse box overlaps a GT ellipse's box at least this much is a fitting sample
 MIN_SAMPLE_IOU = 0.4
-#: the head's four outputs are the corrections divided by these: centre shift (dx, dy) / Q_l and
-#: log a'/a, log b'/b, so each output is of order one
-CORRECTION_SCALES = (0.05, 0.05, 0.1, 0.1)
+#: the head's five outputs are the corrections divided by these: centre shift (dx, dy) / Q_l,
+#: log a'/a, log b'/b and the turn theta' - theta (rad), so each output is of order one
+CORRECTION_SCALES = (0.05, 0.05, 0.1, 0.1, 0.2)
 #: corrections are clamped to this many scale units (an untrained or confused head cannot move an
-#: ellipse far: at most 0.15 Q_l and a factor exp(0.3))
+#: ellipse far: at most 0.15 Q_l, a factor exp(0.3) and 0.6 rad)
 MAX_CORRECTION = 3.0
+#: a GT ellipse rounder than this (b/a) gives no angle target
+MAX_ROUND_RATIO = 0.9
 
 
 def ellipse_code(ellipses: Tensor, squares: Tensor) -> Tensor:
@@ -52,23 +55,25 @@ def ellipse_code(ellipses: Tensor, squares: Tensor) -> Tensor:
 
 
 def refine_ellipses(ellipses: Tensor, squares: Tensor, outputs: Tensor) -> Tensor:
-    """The ellipses ``(N, 5)`` moved by the head's ``outputs`` ``(N, 4)`` (normalised corrections,
+    """The ellipses ``(N, 5)`` moved by the head's ``outputs`` ``(N, 5)`` (normalised corrections,
     clamped to +-:data:`MAX_CORRECTION`): ``c += (o_x, o_y) * 0.05 Q_l``, ``a *= exp(0.1 o_a)``,
-    ``b *= exp(0.1 o_b)``; normalised again (``a >= b``)."""
+    ``b *= exp(0.1 o_b)``, ``theta += 0.2 o_theta``; normalised again (``a >= b``, theta wrapped)."""
     o = outputs.to(ellipses.dtype).clamp(-MAX_CORRECTION, MAX_CORRECTION)
     k = torch.tensor(CORRECTION_SCALES, dtype=ellipses.dtype, device=ellipses.device)
     o = o * k
     ql = squares[:, 2]
     out = torch.stack([ellipses[:, 0] + o[:, 0] * ql, ellipses[:, 1] + o[:, 1] * ql,
-                       ellipses[:, 2] * torch.exp(o[:, 2]), ellipses[:, 3] * torch.exp(o[:, 3]), ellipses[:, 4]], dim=1)
+                       ellipses[:, 2] * torch.exp(o[:, 2]), ellipses[:, 3] * torch.exp(o[:, 3]),
+                       ellipses[:, 4] + o[:, 4]], dim=1)
     return normalize_ellipses(out)
 
 
 def refinement_targets(pred: np.ndarray, squares: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` normalised corrections that take each predicted ellipse ``pred`` (N, 5) in its
-    square ``squares`` (N, 3) to its GT ellipse ``gt`` (N, 5): the centre offset over Q_l, and the log
+    """``(N, 5)`` normalised corrections that take each predicted ellipse ``pred`` (N, 5) in its
+    square ``squares`` (N, 3) to its GT ellipse ``gt`` (N, 5): the centre offset over Q_l, the log
     ratios of the GT's extents along the predicted major and minor axes to the predicted semi-axes,
-    each divided by :data:`CORRECTION_SCALES` (not clamped)."""
+    and the turn of the predicted axes onto the GT's (in ``[-pi/2, pi/2)``; NaN for a GT with ``b/a >``
+    :data:`MAX_ROUND_RATIO`), each divided by :data:`CORRECTION_SCALES` (not clamped)."""
     pred, squares, gt = (np.asarray(v, float).reshape(-1, k) for v, k in ((pred, 5), (squares, 3), (gt, 5)))
     m = ellipse_shape_matrix(gt)
     c, s = np.cos(pred[:, 4]), np.sin(pred[:, 4])
@@ -77,20 +82,22 @@ def refinement_targets(pred: np.ndarray, squares: np.ndarray, gt: np.ndarray) ->
     h_u = np.sqrt(np.einsum("ni,nij,nj->n", u, m, u))
     h_v = np.sqrt(np.einsum("ni,nij,nj->n", v, m, v))
     ql = squares[:, 2]
+    turn = np.mod(gt[:, 4] - pred[:, 4] + np.pi / 2, np.pi) - np.pi / 2
+    turn = np.where(gt[:, 3] <= MAX_ROUND_RATIO * gt[:, 2], turn, np.nan)
     t = np.stack([(gt[:, 0] - pred[:, 0]) / ql, (gt[:, 1] - pred[:, 1]) / ql,
-                  np.log(h_u / pred[:, 2]), np.log(h_v / pred[:, 3])], axis=1)
+                  np.log(h_u / pred[:, 2]), np.log(h_v / pred[:, 3]), turn], axis=1)
     return t / np.asarray(CORRECTION_SCALES)
 
 
 def select_refinement_targets(pred_ellipses: np.ndarray, squares: np.ndarray,
                               gt_ellipses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Targets ``(D, 4)`` of :func:`refinement_targets` for each detection against the GT ellipse
+    """Targets ``(D, 5)`` of :func:`refinement_targets` for each detection against the GT ellipse
     whose box it overlaps most, and that GT's mean radius ``sqrt(a b)`` over the detection's Q_l
     ``(D,)``; NaN where that
     IoU is under :data:`MIN_SAMPLE_IOU` or no GT has an ellipse (box-only GT rows of ``gt_ellipses``
     are NaN)."""
     d = len(pred_ellipses)
-    out, radii = np.full((d, 4), np.nan), np.full(d, np.nan)
+    out, radii = np.full((d, 5), np.nan), np.full(d, np.nan)
     known = np.isfinite(gt_ellipses).all(axis=1) if len(gt_ellipses) else np.zeros(0, bool)
     if d == 0 or not known.any():
         return out, radii
@@ -106,13 +113,15 @@ def select_refinement_targets(pred_ellipses: np.ndarray, squares: np.ndarray,
 
 def fit_refiner(head: EllipseRefinerHead, sets: list[tuple[Tensor, Tensor, Tensor]], epochs: int = 4,
                 lr: float = 1e-3, batch_size: int = 256, weight_decay: float = 1e-3, seed: int = 0) -> list[float]:
-    """Fit ``head`` (in place) on ``sets`` of ``(inputs (N, 2C, 7, 7), codes (N, 6), targets (N, 4))``
-    (rows with targets only) by a smooth L1 of its outputs against the targets, every set carrying the
-    same total weight, AdamW. Returns the mean loss of each epoch."""
+    """Fit ``head`` (in place) on ``sets`` of ``(inputs (N, 2C, 7, 7), codes (N, 6), targets (N, 5))``
+    (rows with targets only; a NaN turn is left out) by a smooth L1 of its outputs against the
+    targets, every set carrying the same total weight, AdamW. Returns the mean loss of each epoch."""
     gen = torch.Generator().manual_seed(seed)
     x = torch.cat([s[0] for s in sets])
     code = torch.cat([s[1] for s in sets]).float()
-    t = torch.cat([s[2] for s in sets]).float().clamp(-3 * MAX_CORRECTION, 3 * MAX_CORRECTION)
+    t = torch.cat([s[2] for s in sets]).float()
+    known = torch.isfinite(t)
+    t = torch.where(known, t, torch.zeros_like(t)).clamp(-3 * MAX_CORRECTION, 3 * MAX_CORRECTION)
     n = len(t)
     w = torch.cat([torch.full((len(s[2]),), n / (len(sets) * max(len(s[2]), 1))) for s in sets])
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
@@ -126,7 +135,8 @@ def fit_refiner(head: EllipseRefinerHead, sets: list[tuple[Tensor, Tensor, Tenso
             idx = perm[i:i + batch_size]
             if len(idx) < 2:  # BatchNorm needs two rows
                 continue
-            per_row = F.smooth_l1_loss(head(x[idx].float(), code[idx]), t[idx], reduction="none").sum(1)
+            per_row = (F.smooth_l1_loss(head(x[idx].float(), code[idx]), t[idx], reduction="none")
+                       * known[idx]).sum(1)
             loss = (per_row * w[idx]).mean()
             opt.zero_grad()
             loss.backward()

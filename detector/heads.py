@@ -210,8 +210,9 @@ class EllipseRefinerHead(nn.Module):
     Input: the same two RoIs as :class:`RescoringHead` (``(N, 2C, 7, 7)``, :meth:`RescoringHead.inputs`)
     and each detection's ellipse expressed in its square Q (``(N, 6)``,
     :func:`detector.ellipse_refinement.ellipse_code`). Two 3x3 conv layers and an MLP over the features,
-    joined by the code, give four corrections (N, 4): the centre shift in units of Q_l and the log
-    factors of the two semi-axes (each in the units of ``ellipse_refinement.CORRECTION_SCALES``). The
+    joined by the code, give five corrections (N, 5): the centre shift in units of Q_l, the log
+    factors of the two semi-axes and the turn of the axes (each in the units of
+    ``ellipse_refinement.CORRECTION_SCALES``). The
     output layer starts at zero, so an unfitted head leaves every ellipse as it was.
     """
 
@@ -220,7 +221,7 @@ class EllipseRefinerHead(nn.Module):
         self.net = nn.Sequential(conv_bn_relu(2 * channels, width), conv_bn_relu(width, width), nn.Flatten(1),
                                  linear_bn_relu(width * roi_size * roi_size, hidden))
         self.joint = linear_bn_relu(hidden + code_dim, hidden)
-        self.corrections = nn.Linear(hidden, 4)
+        self.corrections = nn.Linear(hidden, 5)
         nn.init.zeros_(self.corrections.weight)
         nn.init.zeros_(self.corrections.bias)
 

@@ -51,7 +51,7 @@ class RescoringSamples:
     labels: torch.Tensor  # (N,) bool: a true positive under the evaluation's matching
     n_gt: int  # objects in the images (the recall's denominator)
     codes: torch.Tensor | None = None  # (N, 6) float32: the ellipse in its square Q (ellipse_code)
-    targets: torch.Tensor | None = None  # (N, 4) float32: refinement targets, NaN rows: none
+    targets: torch.Tensor | None = None  # (N, 5) float32: refinement targets, NaN rows: none
     gt_radii: torch.Tensor | None = None  # (N,) float32: sqrt(a b) of the target's GT over Q_l, NaN: none
 
 

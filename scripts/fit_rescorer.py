@@ -49,7 +49,7 @@ from quadric_slam.scene_io import file_sha256  # noqa: E402
 #: the state-dict prefix and the config switch of each head
 HEADS = {"rescorer": ("roi_heads.rescorer", "rescoring_head"), "refiner": ("roi_heads.refiner", "ellipse_refiner_head")}
 #: bumped when the collected samples gain fields, so older cache files are not read
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 
 def parse_jitters(text: str) -> tuple[float, ...]:
@@ -93,7 +93,7 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
 
 def refinement_rows(s: RescoringSamples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The samples' rows with a refinement target: inputs, codes, targets and GT radius over Q_l."""
-    has = torch.isfinite(s.targets).all(dim=1)
+    has = torch.isfinite(s.targets[:, :4]).all(dim=1)
     return s.inputs[has], s.codes[has], s.targets[has], s.gt_radii[has]
 
 
@@ -117,12 +117,20 @@ def refinement_summary(head: EllipseRefinerHead, s: RescoringSamples) -> str:
     gt_c = pred[:, :2] + t[:, :2] * k[:2]
     err0 = (torch.linalg.norm(t[:, :2] * k[:2], dim=1) / r).median().item()
     err1 = (torch.linalg.norm(after[:, :2] - gt_c, dim=1) / r).median().item()
-    gt_axes = pred[:, 2:4] * torch.exp(t[:, 2:4] * k[2:])
+    gt_axes = pred[:, 2:4] * torch.exp(t[:, 2:4] * k[2:4])
     gt = torch.cat([gt_c, gt_axes, pred[:, 4:5]], dim=1).numpy()  # the GT's extents on the predicted axes
     iou0 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(pred.numpy()), ellipse_bbox(gt)))))
     iou1 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(after.numpy()), ellipse_bbox(gt)))))
-    return (f"{len(t)} detections with a target: median centre error / radius {err0:.4f} -> {err1:.4f}, "
+    text = (f"{len(t)} detections with a target: median centre error / radius {err0:.4f} -> {err1:.4f}, "
             f"mean box IoU {iou0:.4f} -> {iou1:.4f}")
+    elongated = torch.isfinite(t[:, 4])
+    if elongated.any():
+        gt_theta = pred[elongated, 4] + t[elongated, 4] * k[4]
+        ang0 = np.degrees(float(t[elongated, 4].abs().mul(k[4]).mean()))
+        turn = torch.remainder(gt_theta - after[elongated, 4] + np.pi / 2, np.pi) - np.pi / 2
+        ang1 = np.degrees(float(turn.abs().mean()))
+        text += f", mean angle error of the {int(elongated.sum())} elongated {ang0:.1f} -> {ang1:.1f} deg"
+    return text
 
 
 def ranking_summary(scores: np.ndarray, labels: np.ndarray, n_gt: int) -> str:

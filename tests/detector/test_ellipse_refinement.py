@@ -26,18 +26,24 @@ SHIPPED = ROOT / "detector" / "weights" / "fruit.safetensors"
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.floats(-0.12, 0.12), st.floats(-0.12, 0.12), st.floats(10, 30), st.floats(0.6, 1.0), st.floats(-1.5, 1.5),
-       st.floats(0.85, 1.15), st.floats(0.85, 1.15))
-def test_the_targets_applied_as_outputs_give_back_the_gt_ellipse(dx, dy, a, ratio, theta, fa, fb):
+@given(st.floats(-0.12, 0.12), st.floats(-0.12, 0.12), st.floats(10, 30), st.floats(0.5, 0.85), st.floats(-1.57, 1.57),
+       st.floats(0.85, 1.15), st.floats(0.9, 1.1), st.floats(-0.25, 0.25))
+def test_the_targets_applied_as_outputs_give_back_the_gt_ellipse(dx, dy, a, ratio, theta, fa, fb, turn):
     gt = np.array([[60.0, 40.0, a, a * ratio, theta]])
     dx, dy = dx * 2.2 * a, dy * 2.2 * a  # in units of Q_l
-    # the prediction: the same axes' directions, shifted and scaled
-    pred = np.array([[60.0 - dx, 40.0 - dy, a * fa, a * ratio * fb, theta]])
+    # the prediction: shifted, scaled and turned (the turn is undone first, so the support function
+    # targets are those of axes aligned with the GT's)
+    pred = np.array([[60.0 - dx, 40.0 - dy, a * fa, a * ratio * fb, theta - turn]])
     squares = np.array([[58.0, 41.0, 2.2 * a]])
     t = refinement_targets(pred, squares, gt)
     assert np.all(np.abs(t) <= MAX_CORRECTION)  # within the clamp for these moves
+    assert np.isclose(t[0, 4] * CORRECTION_SCALES[4], turn, atol=1e-9)
     out = refine_ellipses(torch.tensor(pred), torch.tensor(squares), torch.tensor(t)).numpy()
-    assert np.allclose(out[0, :4], gt[0, :4], atol=1e-6)
+    assert np.allclose(out[0, :2], gt[0, :2], atol=1e-6)
+    d = np.mod(out[0, 4] - gt[0, 4] + np.pi / 2, np.pi) - np.pi / 2
+    assert abs(d) < 1e-6
+    if abs(turn) < 1e-9:
+        assert np.allclose(out[0, 2:4], gt[0, 2:4], atol=1e-6)
 
 
 def test_a_circle_target_is_its_radius_on_both_axes_and_the_code_is_in_q():
@@ -45,7 +51,8 @@ def test_a_circle_target_is_its_radius_on_both_axes_and_the_code_is_in_q():
     pred = np.array([[51.0, 49.0, 14.0, 10.0, 0.7]])
     squares = np.array([[50.0, 50.0, 40.0]])
     t = refinement_targets(pred, squares, gt) * np.asarray(CORRECTION_SCALES)
-    assert np.allclose(t[0], [-1 / 40, 1 / 40, np.log(12 / 14), np.log(12 / 10)])
+    assert np.allclose(t[0, :4], [-1 / 40, 1 / 40, np.log(12 / 14), np.log(12 / 10)])
+    assert np.isnan(t[0, 4])  # a circle has no angle to turn to
     code = ellipse_code(torch.tensor(pred), torch.tensor(squares)).numpy()[0]
     assert np.allclose(code, [1 / 40, -1 / 40, np.log(28 / 40), np.log(20 / 40), np.cos(1.4), np.sin(1.4)])
 
@@ -53,10 +60,11 @@ def test_a_circle_target_is_its_radius_on_both_axes_and_the_code_is_in_q():
 def test_outputs_are_clamped_so_an_ellipse_cannot_move_far():
     e = torch.tensor([[50.0, 50.0, 10.0, 8.0, 0.0]])
     q = torch.tensor([[50.0, 50.0, 30.0]])
-    out = refine_ellipses(e, q, torch.tensor([[100.0, -100.0, 100.0, -100.0]]))
+    out = refine_ellipses(e, q, torch.tensor([[100.0, -100.0, 100.0, -100.0, 100.0]]))
     k = CORRECTION_SCALES
     assert torch.allclose(out[0, :2], torch.tensor([50 + MAX_CORRECTION * k[0] * 30, 50 - MAX_CORRECTION * k[1] * 30]))
     assert torch.allclose(out[0, 2] / 10.0, torch.tensor(np.exp(MAX_CORRECTION * k[2])).float())
+    assert torch.isclose(out[0, 4], torch.tensor(MAX_CORRECTION * k[4]))
 
 
 def test_samples_need_a_gt_ellipse_overlapping_enough():
@@ -65,11 +73,11 @@ def test_samples_need_a_gt_ellipse_overlapping_enough():
     squares = np.array([[50, 50, 28.0], [150, 50, 28.0], [100, 100, 28.0]])
     gt = np.array([[51, 50, 10, 10, 0.0], nan, [200, 200, 10, 10, 0.0]])  # the 2nd is box-only
     t, r = select_refinement_targets(pred, squares, gt)
-    assert np.isfinite(t[0]).all() and np.isnan(t[1:]).all()
+    assert np.isfinite(t[0, :4]).all() and np.isnan(t[1:]).all()
     assert np.isclose(r[0], 10 / 28) and np.isnan(r[1:]).all()
     assert np.isclose(t[0, 0] * CORRECTION_SCALES[0] * 28, 1.0)
     t, r = select_refinement_targets(pred, squares, np.zeros((0, 5)))
-    assert t.shape == (3, 4) and np.isnan(t).all() and np.isnan(r).all()
+    assert t.shape == (3, 5) and np.isnan(t).all() and np.isnan(r).all()
 
 
 def test_an_unfitted_refiner_leaves_every_detection_as_it_was():
@@ -90,7 +98,7 @@ def test_a_fitted_refiner_moves_the_ellipses_only():
     torch.manual_seed(1)
     model = build_model(replace(NATIVE, ellipse_refiner_head=True)).eval()
     with torch.no_grad():
-        model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+        model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0]))
     image, _ = draw_scene(2)
     rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     model.roi_heads.refiner, head = None, model.roi_heads.refiner
@@ -109,13 +117,14 @@ def test_a_fitted_refiner_moves_the_ellipses_only():
 def test_fit_learns_a_correction_that_the_features_carry():
     g = torch.Generator().manual_seed(0)
     n = 800
-    t = torch.zeros(n, 4)
+    t = torch.zeros(n, 5)
     t[:, 0] = torch.randn(n, generator=g)
+    t[::2, 4] = float("nan")  # no angle for these: left out of the loss
     x = torch.randn(n, 8, 7, 7, generator=g) * 0.3
     x[:, 0, 3, 3] += t[:, 0]  # one feature says how far the centre is off
     code = torch.randn(n, 6, generator=g)
     head = EllipseRefinerHead(4)
-    losses = fit_refiner(head, [(x.half(), code, t), (x[:50].half(), code[:50], torch.zeros(50, 4))], epochs=8, lr=3e-3)
+    losses = fit_refiner(head, [(x.half(), code, t), (x[:50].half(), code[:50], torch.zeros(50, 5))], epochs=8, lr=3e-3)
     assert losses[-1] < 0.5 * losses[0]
     with torch.no_grad():
         o = head(x.float(), code)

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from quadric_slam.detection_metrics import box_iou_matrix
+from quadric_slam.detection_metrics import box_iou_matrix, paired_box_iou
 from quadric_slam.ellipse import ellipse_bbox, ellipse_shape_matrix
 
 from .ellipse_coder import normalize_ellipses
@@ -109,6 +109,31 @@ def select_refinement_targets(pred_ellipses: np.ndarray, squares: np.ndarray,
         out[ok] = refinement_targets(pred_ellipses[ok], squares[ok], gt[best[ok]])
         radii[ok] = np.sqrt(gt[best[ok], 2] * gt[best[ok], 3]) / squares[ok, 2]
     return out, radii
+
+
+def code_ellipses(codes: Tensor) -> Tensor:
+    """``(N, 5)``: the ellipses of :func:`ellipse_code` codes in the frame of their square (centre at
+    the origin, side 1)."""
+    return torch.stack([codes[:, 0], codes[:, 1], 0.5 * codes[:, 2].exp(), 0.5 * codes[:, 3].exp(),
+                        0.5 * torch.atan2(codes[:, 5], codes[:, 4])], dim=1)
+
+
+def target_ellipses(codes: Tensor, targets: Tensor) -> Tensor:
+    """``(N, 5)``: what each target asks for, in the frame of the square: the code's ellipse moved by its
+    target (:func:`refine_ellipses` of the unclamped target; no turn where the target has none)."""
+    pred = code_ellipses(codes)
+    k = torch.tensor(CORRECTION_SCALES, dtype=pred.dtype)
+    t = torch.nan_to_num(targets.to(pred.dtype), nan=0.0) * k
+    out = torch.stack([pred[:, 0] + t[:, 0], pred[:, 1] + t[:, 1], pred[:, 2] * torch.exp(t[:, 2]),
+                       pred[:, 3] * torch.exp(t[:, 3]), pred[:, 4] + t[:, 4]], dim=1)
+    return normalize_ellipses(out)
+
+
+def sample_box_iou(codes: Tensor, targets: Tensor) -> np.ndarray:
+    """``(N,)``: IoU of the bounding boxes of each sample's ellipse and of its target ellipse
+    (:func:`target_ellipses`): how good the detection already is."""
+    return paired_box_iou(ellipse_bbox(code_ellipses(codes).double().numpy()),
+                          ellipse_bbox(target_ellipses(codes, targets).double().numpy()))
 
 
 def fit_refiner(head: EllipseRefinerHead, sets: list[tuple[Tensor, Tensor, Tensor]], epochs: int = 4,

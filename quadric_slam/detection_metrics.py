@@ -131,6 +131,17 @@ def box_iou_matrix(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
+def paired_box_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
+    """IoU of each box of ``boxes1`` with the box in the same row of ``boxes2``, ``(N, 4)`` x ``(N, 4)`` -> ``(N,)``."""
+    a = np.asarray(boxes1, float).reshape(-1, 4)
+    b = np.asarray(boxes2, float).reshape(-1, 4)
+    w = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    h = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = w * h
+    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def ellipse_box_similarity(image: ImageDetections) -> np.ndarray:
     """IoU of the ellipses' enclosing boxes (Eq. 4), for "MR over bounding-box IoU"."""
     return box_iou_matrix(ellipse_bbox(image.pred_ellipses.reshape(-1, 5)),

@@ -38,7 +38,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from detector.dataset import read_ellipse_coco  # noqa: E402
-from detector.ellipse_refinement import CORRECTION_SCALES, fit_refiner  # noqa: E402
+from detector.ellipse_refinement import (CORRECTION_SCALES, code_ellipses, fit_refiner, refine_ellipses,  # noqa: E402
+                                         sample_box_iou, target_ellipses)
+from quadric_slam.detection_metrics import paired_box_iou  # noqa: E402
+from quadric_slam.ellipse import ellipse_bbox  # noqa: E402
 from detector.heads import EllipseRefinerHead, RescoringHead  # noqa: E402
 from detector.rescoring import RescoringSamples, collect_samples, fit_rescorer  # noqa: E402
 from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
@@ -91,18 +94,22 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
                             torch.cat([p.gt_radii for p in parts]))
 
 
-def refinement_rows(s: RescoringSamples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The samples' rows with a refinement target: inputs, codes, targets and GT radius over Q_l."""
+def refinement_rows(s: RescoringSamples, min_iou: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                        torch.Tensor]:
+    """The samples' rows with a refinement target whose ellipse's box overlaps the target ellipse's box
+    at least ``min_iou`` (:func:`detector.ellipse_refinement.sample_box_iou`): inputs, codes, targets
+    and GT radius over Q_l."""
     has = torch.isfinite(s.targets[:, :4]).all(dim=1)
+    if min_iou > 0 and bool(has.any()):
+        idx = torch.nonzero(has)[:, 0]
+        good = torch.from_numpy(sample_box_iou(s.codes[idx], s.targets[idx]) >= min_iou)
+        has = torch.zeros_like(has)
+        has[idx[good]] = True
     return s.inputs[has], s.codes[has], s.targets[has], s.gt_radii[has]
 
 
 def refinement_summary(head: EllipseRefinerHead, s: RescoringSamples) -> str:
     """Median centre error over the GT radius and the mean box IoU of the ellipses, before and after."""
-    from detector.ellipse_refinement import refine_ellipses
-    from quadric_slam.detection_metrics import box_iou_matrix
-    from quadric_slam.ellipse import ellipse_bbox
-
     x, code, t, r = refinement_rows(s)
     if not len(t):
         return "no detection with a target"
@@ -110,17 +117,14 @@ def refinement_summary(head: EllipseRefinerHead, s: RescoringSamples) -> str:
         o = torch.cat([head(x[i:i + 1024].float(), code[i:i + 1024]) for i in range(0, len(t), 1024)])
     # in the frame of Q (centre 0, side 1): the predicted ellipse from its code, the GT from the target
     k = torch.tensor(CORRECTION_SCALES)
-    pred = torch.stack([code[:, 0], code[:, 1], 0.5 * code[:, 2].exp(), 0.5 * code[:, 3].exp(),
-                        0.5 * torch.atan2(code[:, 5], code[:, 4])], dim=1)
-    squares = torch.tensor([[0.0, 0.0, 1.0]]).expand(len(t), 3)
-    after = refine_ellipses(pred, squares, o)
+    pred = code_ellipses(code)
+    after = refine_ellipses(pred, torch.tensor([[0.0, 0.0, 1.0]]).expand(len(t), 3), o)
     gt_c = pred[:, :2] + t[:, :2] * k[:2]
     err0 = (torch.linalg.norm(t[:, :2] * k[:2], dim=1) / r).median().item()
     err1 = (torch.linalg.norm(after[:, :2] - gt_c, dim=1) / r).median().item()
-    gt_axes = pred[:, 2:4] * torch.exp(t[:, 2:4] * k[2:4])
-    gt = torch.cat([gt_c, gt_axes, pred[:, 4:5]], dim=1).numpy()  # the GT's extents on the predicted axes
-    iou0 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(pred.numpy()), ellipse_bbox(gt)))))
-    iou1 = float(np.mean(np.diag(box_iou_matrix(ellipse_bbox(after.numpy()), ellipse_bbox(gt)))))
+    gt = ellipse_bbox(target_ellipses(code, t).numpy())
+    iou0 = float(np.mean(paired_box_iou(ellipse_bbox(pred.numpy()), gt)))
+    iou1 = float(np.mean(paired_box_iou(ellipse_bbox(after.numpy()), gt)))
     text = (f"{len(t)} detections with a target: median centre error / radius {err0:.4f} -> {err1:.4f}, "
             f"mean box IoU {iou0:.4f} -> {iou1:.4f}")
     elongated = torch.isfinite(t[:, 4])
@@ -171,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     prefix, switch = HEADS[args.head]
     if args.head == "refiner":
         head = EllipseRefinerHead(config.fpn_channels)
-        rows = [r for r in (refinement_rows(s)[:3] for s in sets) if len(r[2])]
+        rows = [r for r in (refinement_rows(s, args.min_iou)[:3] for s in sets) if len(r[2])]
         if not rows:
             raise InputError(", ".join(args.train_set), None, None,
                              "no detection overlaps a GT ellipse enough to be a refinement sample")
@@ -190,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
     meta = {**weights.metadata, f"{args.head}_fit": {
         "from": str(args.weights), "from_sha256": sha, "train_sets": list(args.train_set),
         "detections": n_fit, "jitters": list(jitters), "epochs": args.epochs,
+        **({"min_iou": args.min_iou} if args.head == "refiner" else {}),
         "lr": args.lr, "seed": args.seed, "epoch_losses": [round(v, 5) for v in losses],
         "command": "python scripts/fit_rescorer.py " + " ".join(sys.argv[1:])}}
     save_weights(args.out, state, new_config, meta)
@@ -217,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jitters", default="1,0,3",
                    help="scale jitters per image, 0 = random in [0.7, 1.4] (default 1,0,3)")
     p.add_argument("--epochs", type=int, default=3, help="passes over the detections (default 3)")
+    p.add_argument("--min-iou", type=float, default=0.6,
+                   help="refiner: fit on the detections whose ellipse's box overlaps its target's at least this "
+                        "much (default 0.6; the corrections of good detections are what the pipeline keeps)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", help="keep each set's collected detections here")

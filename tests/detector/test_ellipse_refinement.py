@@ -11,7 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector.ellipse_refinement import (CORRECTION_SCALES, MAX_CORRECTION, ellipse_code, fit_refiner,
-                                         refine_ellipses, refinement_targets, select_refinement_targets)
+                                         refine_ellipses, refinement_targets, sample_box_iou, select_refinement_targets,
+                                         target_ellipses)
+from quadric_slam.detection_metrics import box_iou_matrix, paired_box_iou
+from quadric_slam.ellipse import ellipse_bbox
 from detector.heads import EllipseRefinerHead
 from detector.model import build_model
 from detector.rescoring import detections_with_inputs
@@ -55,6 +58,23 @@ def test_a_circle_target_is_its_radius_on_both_axes_and_the_code_is_in_q():
     assert np.isnan(t[0, 4])  # a circle has no angle to turn to
     code = ellipse_code(torch.tensor(pred), torch.tensor(squares)).numpy()[0]
     assert np.allclose(code, [1 / 40, -1 / 40, np.log(28 / 40), np.log(20 / 40), np.cos(1.4), np.sin(1.4)])
+
+
+def test_the_target_ellipse_in_q_and_the_samples_box_iou():
+    gt = np.array([[52.0, 50.0, 12.0, 7.0, 0.4], [50.0, 50.0, 10.0, 10.0, 0.0]])
+    pred = np.array([[50.0, 50.0, 12.0, 7.0, 0.4], [50.0, 50.0, 10.0, 10.0, 0.0]])
+    squares = np.array([[49.0, 51.0, 30.0], [50.0, 50.0, 28.0]])
+    code = ellipse_code(torch.tensor(pred), torch.tensor(squares))
+    t = torch.tensor(refinement_targets(pred, squares, gt))
+    # the target ellipse, mapped back from Q to the image, is the GT
+    q = target_ellipses(code, t).numpy()
+    back = np.column_stack([q[:, 0] * squares[:, 2] + squares[:, 0], q[:, 1] * squares[:, 2] + squares[:, 1],
+                            q[:, 2:4] * squares[:, 2:3], q[:, 4]])
+    assert np.allclose(back, gt, atol=1e-6)
+    iou = sample_box_iou(code, t)
+    expected = paired_box_iou(ellipse_bbox(pred), ellipse_bbox(gt))
+    assert np.allclose(iou, expected) and iou[1] == 1.0 and iou[0] < 1.0
+    assert np.allclose(expected, np.diag(box_iou_matrix(ellipse_bbox(pred), ellipse_bbox(gt))))
 
 
 def test_outputs_are_clamped_so_an_ellipse_cannot_move_far():
@@ -146,7 +166,7 @@ def test_fit_script_with_head_refiner_adds_the_head_and_keeps_the_rest(tmp_path)
                           capture_output=True, text=True, cwd=ROOT)
     assert none.returncode == 2 and "no detection overlaps a GT ellipse" in none.stderr and not out.exists()
     cmd = [sys.executable, str(ROOT / "scripts" / "fit_rescorer.py"), "--head", "refiner", "--weights", str(src),
-           "--train-set", str(ann), "--out", str(out), "--epochs", "2", "--jitters", "1",
+           "--train-set", str(ann), "--out", str(out), "--epochs", "2", "--jitters", "1", "--min-iou", "0.5",
            "--cache-dir", str(tmp_path / "cache"), "--eval-set", str(ann)]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
@@ -154,6 +174,7 @@ def test_fit_script_with_head_refiner_adds_the_head_and_keeps_the_rest(tmp_path)
     before, after = load_weights(src), load_weights(out)
     assert after.config == replace(before.config, ellipse_refiner_head=True)
     assert after.metadata["note"] == "kept" and after.metadata["refiner_fit"]["detections"] > 0
+    assert after.metadata["refiner_fit"]["min_iou"] == 0.5
     assert all(k.startswith("roi_heads.refiner.") for k in set(after.state_dict) - set(before.state_dict))
     assert all(torch.equal(before.state_dict[k], after.state_dict[k]) for k in before.state_dict)
     image, _ = draw_scene(1)

@@ -72,7 +72,11 @@ def _map_back(pred: dict, a_back: np.ndarray, score_thresh: float | None) -> dic
         # centre sigmas scale per axis; axis sigmas by the mean scale (sx == sy up to rounding)
         sig = (sig.detach().float().cpu().numpy().astype(float)[keep]
                * np.array([sx, sy, np.sqrt(sx * sy), np.sqrt(sx * sy), 1.0]))
-    return {"ellipses": ell, "scores": scores[keep], "visible_boxes": vis, "sigmas": sig}
+    out = {"ellipses": ell, "scores": scores[keep], "visible_boxes": vis, "sigmas": sig}
+    if "head_ellipses" in pred:  # a refined model: the ellipse head's own ellipses (detector.ellipse_refinement)
+        head = pred["head_ellipses"].detach().float().cpu().numpy().astype(float)[keep]
+        out["head_ellipses"] = transform_ellipses(head, a_back) if len(head) else np.zeros((0, 5))
+    return out
 
 
 class EllipseDetector:
@@ -143,7 +147,7 @@ class EllipseDetector:
         for d, s in raw:
             keep = np.ones(len(d["scores"]), bool) if score_thresh is None else d["scores"] >= score_thresh
             order = np.argsort(-d["scores"][keep], kind="stable")
-            res = {k: (None if v is None else v[keep][order]) for k, v in d.items()}
+            res = {k: (None if v is None else v[keep][order]) for k, v in d.items() if k != "head_ellipses"}
             res["scale"] = s
             out.append(res)
         return out
@@ -264,7 +268,7 @@ class EllipseDetector:
             groups.append(tiles)
             meta.append((k, s, whole))
         for (k, s, whole), d, per_tile in zip(meta, *self._detect_tile_groups(groups, batch_size)):
-            e = d["ellipses"]
+            e = d.get("head_ellipses", d["ellipses"])  # the scale is chosen as without a refiner
             diam = 2.0 * np.sqrt(e[:, 2] * e[:, 3]) if len(e) else np.zeros(0)
             probes[k].append(Probe(s, whole, diam, d["scores"]))
             merged[(k, s)] = d

@@ -210,7 +210,7 @@ class EllipseRoIHeads(RoIHeads):
                     squares: Tensor, f14: Tensor, f7: Tensor) -> list[dict[str, Tensor]]:
         """Per image: the detections above ``score_thresh`` after NMS (by the classifier's score), at
         most ``detections_per_img``; with a re-scorer their scores are then its corrected ones, with a
-        refiner their ellipses its refined ones."""
+        refiner their ellipses its refined ones (and ``head_ellipses`` the ellipse head's own)."""
         logits = out["class_logits"]
         # = softmax(logits)[:, 1] for score_logit_shift 0 (two classes)
         z = logits[:, 1] - logits[:, 0] - self.score_logit_shift
@@ -239,9 +239,13 @@ class EllipseRoIHeads(RoIHeads):
                     det["rescoring_inputs"], det["base_logits"], det["squares"] = x, z[idx], squares[idx]
                 if self.rescorer is not None and len(idx):
                     det["scores"] = torch.sigmoid(z[idx] + self.rescorer(x).to(z.dtype))
-                if self.refiner is not None and len(idx):
-                    q = squares[idx]
-                    det["ellipses"] = refine_ellipses(el[keep], q, self.refiner(x, ellipse_code(el[keep], q)))
+                if self.refiner is not None:
+                    # the ellipse head's own ellipses stay beside the refined ones: inference decides
+                    # with them which detections are one object and what scale an image needs
+                    det["head_ellipses"] = el[keep]
+                    if len(idx):
+                        q = squares[idx]
+                        det["ellipses"] = refine_ellipses(el[keep], q, self.refiner(x, ellipse_code(el[keep], q)))
             if sigmas is not None:
                 det["sigmas"] = sigmas[sl][keep]
             results.append(det)

@@ -75,10 +75,14 @@ def merge_detections(per_tile: list[dict], cut: list[np.ndarray], iou: float = M
     """One detection per object from the tiles' detections (already in image pixels).
 
     ``per_tile``: dicts with ``ellipses`` (N, 5), ``scores`` (N,), ``visible_boxes`` (N, 4) and
-    ``sigmas`` (N, 5) or None; ``cut``: per tile the (N,) flags of :func:`cut_by_inner_edge`.
-    Returns the same keys, highest score first.
+    ``sigmas`` (N, 5) or None, and from a refined model ``head_ellipses`` (N, 5), the ellipse head's
+    own, which then decide what is one object (the refiner moves ellipses; it does not merge or split
+    objects: :mod:`detector.ellipse_refinement`); ``cut``: per tile the (N,) flags of
+    :func:`cut_by_inner_edge`. Returns the same keys, highest score first.
     """
     widths = {"ellipses": 5, "scores": 1, "visible_boxes": 4}
+    if per_tile and all("head_ellipses" in d for d in per_tile):
+        widths["head_ellipses"] = 5
     cat = {k: np.concatenate([np.zeros((0, n))] + [np.asarray(d[k], float).reshape(-1, n) for d in per_tile])
            for k, n in widths.items()}
     cat["scores"] = cat["scores"].reshape(-1)
@@ -87,7 +91,7 @@ def merge_detections(per_tile: list[dict], cut: list[np.ndarray], iou: float = M
     flags = np.concatenate([np.zeros(0, bool)] + [np.asarray(c, bool).reshape(-1) for c in cut])
     if len(cat["scores"]) == 0:
         return {**cat, "sigmas": sigmas}
-    boxes = ellipse_bbox(cat["ellipses"])
+    boxes = ellipse_bbox(cat.get("head_ellipses", cat["ellipses"]))
     alive = np.ones(len(flags), bool)
     if flags.any() and (~flags).any():
         # a cut piece whose visible part lies mostly inside an uncut detection's ellipse box is that object

@@ -183,3 +183,36 @@ def test_fit_script_with_head_refiner_adds_the_head_and_keeps_the_rest(tmp_path)
         d1 = build_model_from_weights(out)[0]([image])[0]
     assert torch.equal(d0["boxes"], d1["boxes"]) and torch.equal(d0["scores"], d1["scores"])
     assert not torch.allclose(d0["ellipses"], d1["ellipses"])
+
+
+def test_the_tile_merge_decides_with_the_ellipse_heads_own_ellipses():
+    from detector.tiling import merge_detections
+
+    # two fruit side by side; the refined ellipses (wrongly) overlap, the head's own do not
+    head = np.array([[40.0, 50.0, 10.0, 10.0, 0.0], [62.0, 50.0, 10.0, 10.0, 0.0]])
+    refined = np.array([[48.0, 50.0, 10.0, 10.0, 0.0], [52.0, 50.0, 10.0, 10.0, 0.0]])
+    tile = {"ellipses": refined, "head_ellipses": head, "scores": np.array([0.9, 0.8]),
+            "visible_boxes": ellipse_bbox(head), "sigmas": None}
+    out = merge_detections([tile], [np.zeros(2, bool)])
+    assert len(out["scores"]) == 2 and np.allclose(out["ellipses"], refined) and np.allclose(out["head_ellipses"], head)
+    plain = merge_detections([{k: v for k, v in tile.items() if k != "head_ellipses"}], [np.zeros(2, bool)])
+    assert len(plain["scores"]) == 1  # without them the refined ellipses would be taken for one object
+
+
+def test_a_refined_detector_returns_the_refined_ellipses_only():
+    from detector.inference import EllipseDetector
+
+    torch.manual_seed(1)
+    model = build_model(replace(NATIVE, ellipse_refiner_head=True)).eval()
+    with torch.no_grad():
+        model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0]))
+    image, _ = draw_scene(2)
+    rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    refined = EllipseDetector(model, model.config, torch.device("cpu")).predict([rgb], scale=1.0)[0]
+    model.roi_heads.refiner = None
+    plain = EllipseDetector(model, model.config, torch.device("cpu")).predict([rgb], scale=1.0)[0]
+    assert "head_ellipses" not in refined
+    # the same detections (the merge decided with the head's ellipses), each moved right by 0.05 Q_l
+    assert np.allclose(refined["scores"], plain["scores"])
+    assert np.all(refined["ellipses"][:, 0] > plain["ellipses"][:, 0]) and np.allclose(
+        refined["ellipses"][:, 1:], plain["ellipses"][:, 1:], atol=1e-4)

@@ -684,12 +684,17 @@ def train(cfg: TrainConfig, train_set: str | Path, out_dir: str | Path, val_set:
     model = build_detector(cfg.model)
     if cfg.init_weights and ckpt is None:
         init_from_weights(model, cfg.init_weights, cfg.model, cfg.init_modules)
-    rescorer = getattr(getattr(model, "roi_heads", None), "rescorer", None)
-    if rescorer is not None:  # fitted on the frozen detector (detector.rescoring): carried as it is
-        rescorer.requires_grad_(False)
-        if dist_info.is_main:
-            print("note: the re-scorer (model.rescoring_head) is not trained here; refit it on the trained "
-                  "model with scripts/fit_rescorer.py", file=sys.stderr)
+    heads = getattr(model, "roi_heads", None)
+    # the second-stage heads are fitted on the frozen detector (detector.rescoring,
+    # detector.ellipse_refinement): carried as they are
+    for attr, name, option in (("rescorer", "the re-scorer (model.rescoring_head)", ""),
+                               ("refiner", "the ellipse refiner (model.ellipse_refiner_head)", " --head refiner")):
+        head = getattr(heads, attr, None)
+        if head is not None:
+            head.requires_grad_(False)
+            if dist_info.is_main:
+                print(f"note: {name} is not trained here; refit it on the trained model with "
+                      f"scripts/fit_rescorer.py{option}", file=sys.stderr)
     model = model.to(dev)
     use_amp = bool(cfg.amp and dev.type == "cuda")
     state = build_train_state(cfg, model, total, use_amp)

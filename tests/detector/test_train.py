@@ -177,3 +177,25 @@ def test_data_folder_validates_on_its_val_split_never_on_test(data, tmp_path, mo
     write_tiny_coco(data / "val", 1, seed=8, objects=(1, 1))
     assert detector_main(["train", "--data", str(data), "--config", cfg, "--out", str(tmp_path / "b")]) == 0
     assert seen[-1] == data / "val" / "annotations.json"
+
+
+def test_training_leaves_the_second_stage_heads_as_they_are(data, tmp_path, capsys):
+    """The re-scorer and the ellipse refiner are fitted on the frozen detector, never by `train`."""
+    from dataclasses import replace
+
+    model = replace(TINY, rescoring_head=True, ellipse_refiner_head=True)
+    cfg = TrainConfig(model=model, batch_size=1, lr=0.01, warmup_iters=1, max_iters=2, augment=False,
+                      log_every=1, val_every_iters=1000, checkpoint_every=1000)
+    p = tmp_path / "cfg.json"
+    p.write_text(json.dumps(cfg.to_dict()))
+    out = tmp_path / "run"
+    test_set = str(data / "test" / "annotations.json")
+    assert detector_main(["train", "--train-set", test_set, "--config", str(p), "--out", str(out),
+                          "--device", "cpu", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "the re-scorer (model.rescoring_head) is not trained here" in err
+    assert "fit_rescorer.py --head refiner" in err
+    state = load_weights(out / "model.safetensors").state_dict
+    for name in ("roi_heads.rescorer.delta.weight", "roi_heads.refiner.corrections.weight"):
+        assert torch.count_nonzero(state[name]) == 0, name  # still the zero start
+    assert torch.count_nonzero(state["roi_heads.ellipse_head.offsets.weight"]) > 0

@@ -154,8 +154,9 @@ def test_fit_learns_a_correction_that_the_features_carry():
 def test_fit_script_with_head_refiner_adds_the_head_and_keeps_the_rest(tmp_path):
     torch.manual_seed(0)
     shipped = load_weights(SHIPPED)  # a trained detector, so that its detections overlap the fruit
-    src = tmp_path / "model.safetensors"
-    save_weights(src, shipped.state_dict, shipped.config, {"note": "kept"})
+    src = tmp_path / "model.safetensors"  # ... less its own refiner
+    state = {k: v for k, v in shipped.state_dict.items() if not k.startswith("roi_heads.refiner.")}
+    save_weights(src, state, replace(shipped.config, ellipse_refiner_head=False), {"note": "kept"})
     ann = write_tiny_coco(tmp_path / "set", 6, seed=3)
     out = tmp_path / "fitted.safetensors"
     # a random model finds nothing to learn from: one line, nothing written

@@ -116,24 +116,26 @@ def refinement_summary(head: EllipseRefinerHead, s: RescoringSamples) -> str:
     with torch.no_grad():
         o = torch.cat([head(x[i:i + 1024].float(), code[i:i + 1024]) for i in range(0, len(t), 1024)])
     # in the frame of Q (centre 0, side 1): the predicted ellipse from its code, the GT from the target
-    k = torch.tensor(CORRECTION_SCALES)
     pred = code_ellipses(code)
     after = refine_ellipses(pred, torch.tensor([[0.0, 0.0, 1.0]]).expand(len(t), 3), o)
-    gt_c = pred[:, :2] + t[:, :2] * k[:2]
-    err0 = (torch.linalg.norm(t[:, :2] * k[:2], dim=1) / r).median().item()
-    err1 = (torch.linalg.norm(after[:, :2] - gt_c, dim=1) / r).median().item()
-    gt = ellipse_bbox(target_ellipses(code, t).numpy())
-    iou0 = float(np.mean(paired_box_iou(ellipse_bbox(pred.numpy()), gt)))
-    iou1 = float(np.mean(paired_box_iou(ellipse_bbox(after.numpy()), gt)))
+    gt = target_ellipses(code, t)
+    err0 = (torch.linalg.norm(pred[:, :2] - gt[:, :2], dim=1) / r).median().item()
+    err1 = (torch.linalg.norm(after[:, :2] - gt[:, :2], dim=1) / r).median().item()
+    gt_box = ellipse_bbox(gt.numpy())
+    iou0 = float(np.mean(paired_box_iou(ellipse_bbox(pred.numpy()), gt_box)))
+    iou1 = float(np.mean(paired_box_iou(ellipse_bbox(after.numpy()), gt_box)))
     text = (f"{len(t)} detections with a target: median centre error / radius {err0:.4f} -> {err1:.4f}, "
             f"mean box IoU {iou0:.4f} -> {iou1:.4f}")
     elongated = torch.isfinite(t[:, 4])
     if elongated.any():
-        gt_theta = pred[elongated, 4] + t[elongated, 4] * k[4]
-        ang0 = np.degrees(float(t[elongated, 4].abs().mul(k[4]).mean()))
-        turn = torch.remainder(gt_theta - after[elongated, 4] + np.pi / 2, np.pi) - np.pi / 2
-        ang1 = np.degrees(float(turn.abs().mean()))
-        text += f", mean angle error of the {int(elongated.sum())} elongated {ang0:.1f} -> {ang1:.1f} deg"
+        # the axis angle of the GT, modulo pi (the target turns the predicted axes onto it)
+        gt_theta = pred[elongated, 4] + t[elongated, 4] * CORRECTION_SCALES[4]
+
+        def mean_turn_deg(theta: torch.Tensor) -> float:
+            return float(np.degrees((torch.remainder(gt_theta - theta + np.pi / 2, np.pi) - np.pi / 2).abs().mean()))
+
+        text += (f", mean angle error of the {int(elongated.sum())} elongated {mean_turn_deg(pred[elongated, 4]):.1f}"
+                 f" -> {mean_turn_deg(after[elongated, 4]):.1f} deg")
     return text
 
 

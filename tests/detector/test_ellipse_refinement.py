@@ -1,5 +1,6 @@
 """The second-stage refinement of final ellipses: its targets and their inverse, the choice of
-samples, its neutral start, its fit, the model's use of it and the fitting script's --head refiner."""
+samples, its fit (its neutral start: tests/detector/test_rescoring.py), the model's use of it and
+the fitting script's --head refiner."""
 import subprocess
 import sys
 from dataclasses import replace
@@ -100,27 +101,18 @@ def test_samples_need_a_gt_ellipse_overlapping_enough():
     assert t.shape == (3, 5) and np.isnan(t).all() and np.isnan(r).all()
 
 
-def test_an_unfitted_refiner_leaves_every_detection_as_it_was():
-    torch.manual_seed(0)
-    base = build_model(NATIVE).eval()
-    with_head = build_model(replace(NATIVE, ellipse_refiner_head=True)).eval()
-    missing = with_head.load_state_dict(base.state_dict(), strict=False).missing_keys
-    assert missing and all(k.startswith("roi_heads.refiner.") for k in missing)
-    image, _ = draw_scene(0)
-    with torch.no_grad():
-        d0, d1 = base([image])[0], with_head([image])[0]
-    assert len(d0["scores"]) > 0
-    for k in ("scores", "boxes", "ellipses"):
-        assert torch.allclose(d0[k], d1[k], atol=1e-5), k
-
-
-def test_a_fitted_refiner_moves_the_ellipses_only():
+def _model_shifting_right() -> tuple[torch.nn.Module, np.ndarray]:
+    """A random native model whose refiner moves every ellipse right by 0.05 Q_l, and an RGB scene."""
     torch.manual_seed(1)
     model = build_model(replace(NATIVE, ellipse_refiner_head=True)).eval()
     with torch.no_grad():
         model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0]))
     image, _ = draw_scene(2)
-    rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    return model, (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+
+def test_a_fitted_refiner_moves_the_ellipses_only():
+    model, rgb = _model_shifting_right()
     model.roi_heads.refiner, head = None, model.roi_heads.refiner
     plain = detections_with_inputs(model, rgb)
     model.roi_heads.refiner = head
@@ -203,12 +195,7 @@ def test_the_tile_merge_decides_with_the_ellipse_heads_own_ellipses():
 def test_a_refined_detector_returns_the_refined_ellipses_only():
     from detector.inference import EllipseDetector
 
-    torch.manual_seed(1)
-    model = build_model(replace(NATIVE, ellipse_refiner_head=True)).eval()
-    with torch.no_grad():
-        model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0]))
-    image, _ = draw_scene(2)
-    rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    model, rgb = _model_shifting_right()
     refined = EllipseDetector(model, model.config, torch.device("cpu")).predict([rgb], scale=1.0)[0]
     model.roi_heads.refiner = None
     plain = EllipseDetector(model, model.config, torch.device("cpu")).predict([rgb], scale=1.0)[0]

@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from detector.heads import RescoringHead
@@ -35,18 +36,21 @@ def test_labels_match_whole_ellipses_by_their_box_and_box_only_objects_by_the_vi
     assert label_detections(scores, pred_e, pred_b, np.zeros((0, 5)), np.zeros((0, 4))).tolist() == [False] * 4
 
 
-def test_an_unfitted_rescorer_leaves_every_detection_as_it_was():
+@pytest.mark.parametrize("switch, prefix, atol", [("rescoring_head", "roi_heads.rescorer.", 1e-6),
+                                                  ("ellipse_refiner_head", "roi_heads.refiner.", 1e-5)])
+def test_an_unfitted_second_stage_head_leaves_every_detection_as_it_was(switch, prefix, atol):
+    """The re-scorer and the ellipse refiner (detector.ellipse_refinement) both start neutral."""
     torch.manual_seed(0)
     base = build_model(NATIVE).eval()
-    with_head = build_model(replace(NATIVE, rescoring_head=True)).eval()
+    with_head = build_model(replace(NATIVE, **{switch: True})).eval()
     missing = with_head.load_state_dict(base.state_dict(), strict=False).missing_keys
-    assert missing and all(k.startswith("roi_heads.rescorer.") for k in missing)
+    assert missing and all(k.startswith(prefix) for k in missing)
     image, _ = draw_scene(0)
     with torch.no_grad():
         d0, d1 = base([image])[0], with_head([image])[0]
     assert len(d0["scores"]) > 0
     for k in ("scores", "boxes", "ellipses"):
-        assert torch.allclose(d0[k], d1[k], atol=1e-6), k
+        assert torch.allclose(d0[k], d1[k], atol=atol), k
 
 
 def test_a_fitted_rescorer_changes_scores_only_and_records_its_inputs():

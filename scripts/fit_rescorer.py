@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import math
 import sys
 from pathlib import Path
 
@@ -52,7 +53,7 @@ from quadric_slam.scene_io import file_sha256  # noqa: E402
 #: the state-dict prefix and the config switch of each head
 HEADS = {"rescorer": ("roi_heads.rescorer", "rescoring_head"), "refiner": ("roi_heads.refiner", "ellipse_refiner_head")}
 #: bumped when the collected samples gain fields, so older cache files are not read
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 
 
 def parse_jitters(text: str) -> tuple[float, ...]:
@@ -65,19 +66,36 @@ def parse_jitters(text: str) -> tuple[float, ...]:
     return out
 
 
+def parse_set_weights(text: str | None, n_sets: int) -> list[float]:
+    """``--set-weights``: one positive number per ``--train-set`` (default: all 1)."""
+    if text is None:
+        return [1.0] * n_sets
+    try:
+        out = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InputError("--set-weights", None, None, f"expected comma-separated numbers, got {text!r}") from None
+    if len(out) != n_sets or any(not (v > 0 and math.isfinite(v)) for v in out):
+        raise InputError("--set-weights", None, None,
+                         f"expected {n_sets} positive numbers, one per --train-set, got {text!r}")
+    return out
+
+
 def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], max_images: int | None,
-                cache_dir: Path | None, weights_sha: str) -> RescoringSamples:
+                cache_dir: Path | None, weights_sha: str, keep_crops: bool = True) -> RescoringSamples:
     """One set's samples at each jitter, each from ``cache_dir`` when collected before with the same
-    weights, set, jitter and place in the list (a random jitter draws from a seed of its place)."""
+    weights, set, jitter, place in the list (a random jitter draws from a seed of its place) and
+    refiner (on or off in ``model``). ``keep_crops`` False drops the pixel crops (memory)."""
     where = Path(path).resolve().parent
     records = None
     parts = []
     for k, jitter in enumerate(jitters):
+        refined = model.roi_heads.refiner is not None
         key = hashlib.sha256(f"v{CACHE_VERSION}|{weights_sha}|{Path(path).resolve()}|{jitter}|{k}|{max_images}"
-                             .encode()).hexdigest()
+                             f"|refined{refined}".encode()).hexdigest()
         cached = cache_dir / f"{where.parent.name}_{where.name}_j{jitter:g}_{key[:12]}.pt" if cache_dir else None
         if cached is not None and cached.exists():
-            parts.append(RescoringSamples(**torch.load(cached)))
+            part = RescoringSamples(**torch.load(cached))
+            parts.append(part if keep_crops else dataclasses.replace(part, crops=None))
             continue
         if records is None:
             records = read_ellipse_coco(path, require_ellipse=False)[:max_images]
@@ -87,11 +105,12 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
             tmp = cached.with_suffix(".tmp")
             torch.save(dataclasses.asdict(samples), tmp)
             tmp.replace(cached)
-        parts.append(samples)
+        parts.append(samples if keep_crops else dataclasses.replace(samples, crops=None))
     return RescoringSamples(torch.cat([p.inputs for p in parts]), torch.cat([p.base_logits for p in parts]),
                             torch.cat([p.labels for p in parts]), sum(p.n_gt for p in parts),
                             torch.cat([p.codes for p in parts]), torch.cat([p.targets for p in parts]),
-                            torch.cat([p.gt_radii for p in parts]))
+                            torch.cat([p.gt_radii for p in parts]),
+                            torch.cat([p.crops for p in parts]) if keep_crops else None)
 
 
 def refinement_rows(s: RescoringSamples, min_iou: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
@@ -156,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)
     jitters = parse_jitters(args.jitters)
+    set_weights = parse_set_weights(args.set_weights, len(args.train_set))  # checked before the long collection
     weights = load_weights(args.weights)
     config = weights.config
     if config.image_size != 0:
@@ -163,13 +183,15 @@ def run(args: argparse.Namespace) -> int:
     model, _, _ = build_model_from_weights(args.weights)
     model = model.float().eval()
     model.roi_heads.rescorer = None  # the base logits and the labels come from the classifier alone
-    model.roi_heads.refiner = None  # the samples are the ellipse head's own ellipses
+    if args.head == "refiner":
+        model.roi_heads.refiner = None  # its samples are the ellipse head's own ellipses
+    # (a re-scorer's labels come from the final ellipses, refined where the model has a refiner)
     sha = file_sha256(args.weights)
     cache = Path(args.cache_dir) if args.cache_dir else None
     fruit_px = float(config.fruit_px)
     sets = []
     for path in args.train_set:
-        s = samples_for(model, path, fruit_px, jitters, args.max_images, cache, sha)
+        s = samples_for(model, path, fruit_px, jitters, args.max_images, cache, sha, keep_crops=args.crops)
         print(f"{path}: {len(s.labels)} detections, {int(s.labels.sum())} true, {s.n_gt} objects", file=sys.stderr)
         sets.append(s)
     if args.collect_only:
@@ -184,31 +206,36 @@ def run(args: argparse.Namespace) -> int:
         losses = fit_refiner(head, rows, epochs=args.epochs, lr=args.lr, seed=args.seed)
         n_fit = int(sum(len(r[2]) for r in rows))
     else:
-        head = RescoringHead(config.fpn_channels)
-        losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed)
+        head = RescoringHead(config.fpn_channels, crops=args.crops)
+        losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed,
+                              set_weights=set_weights)
         n_fit = int(sum(len(s.labels) for s in sets))
     print("epoch losses: " + ", ".join(f"{v:.4f}" for v in losses), file=sys.stderr)
     state = {k: v for k, v in weights.state_dict.items() if not k.startswith(prefix + ".")}
     dtype = state["roi_heads.ellipse_head.cls_score.weight"].dtype
     for k, v in head.state_dict().items():
         state[f"{prefix}.{k}"] = v.to(dtype) if v.is_floating_point() else v
-    new_config = dataclasses.replace(config, **{switch: True})
+    new_config = dataclasses.replace(config, **{switch: True},
+                                     **({"rescoring_crops": args.crops} if args.head == "rescorer" else {}))
     meta = {**weights.metadata, f"{args.head}_fit": {
         "from": str(args.weights), "from_sha256": sha, "train_sets": list(args.train_set),
         "detections": n_fit, "jitters": list(jitters), "epochs": args.epochs,
-        **({"min_iou": args.min_iou} if args.head == "refiner" else {}),
+        **({"min_iou": args.min_iou} if args.head == "refiner" else
+           {"crops": args.crops, "set_weights": set_weights}),
         "lr": args.lr, "seed": args.seed, "epoch_losses": [round(v, 5) for v in losses],
         "command": "python scripts/fit_rescorer.py " + " ".join(sys.argv[1:])}}
     save_weights(args.out, state, new_config, meta)
     print(f"wrote {args.out} ({args.head} fitted on {n_fit} detections)")
     for path in args.eval_set or []:
-        s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha)
+        s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha, keep_crops=args.crops)
         if args.head == "refiner":
             print(f"{path}: {refinement_summary(head, s)}")
             continue
         labels = s.labels.numpy()
         with torch.no_grad():
-            after = torch.sigmoid(s.base_logits + head(s.inputs.float())).numpy()
+            after = torch.sigmoid(s.base_logits + torch.cat([
+                head(s.inputs[i:i + 1024].float(), s.crops[i:i + 1024].float() if args.crops else None)
+                for i in range(0, len(s.labels), 1024)])).numpy()
         before = torch.sigmoid(s.base_logits).numpy()
         print(f"{path}: before: {ranking_summary(before, labels, s.n_gt)}; "
               f"after: {ranking_summary(after, labels, s.n_gt)}")
@@ -227,6 +254,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-iou", type=float, default=0.6,
                    help="refiner: fit on the detections whose ellipse's box overlaps its target's at least this "
                         "much (default 0.6; the corrections of good detections are what the pipeline keeps)")
+    p.add_argument("--crops", action="store_true",
+                   help="re-scorer: also read each detection's pixels (model.rescoring_crops)")
+    p.add_argument("--set-weights", help="re-scorer: the relative total weight of each --train-set in the loss, "
+                                          "comma-separated in their order (default: all the same)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", help="keep each set's collected detections here")

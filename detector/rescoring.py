@@ -145,7 +145,8 @@ def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int 
     crops = torch.cat([s.crops for s in sets]) if head.reads_crops else None
     z = torch.cat([s.base_logits for s in sets])
     y = torch.cat([s.labels for s in sets]).float()
-    w = torch.cat([torch.full((len(s.labels),), float(f) * len(y) / max(len(s.labels), 1)) for s, f in zip(sets, share)])
+    w = torch.cat([torch.full((len(s.labels),), float(f) * len(y) / max(len(s.labels), 1))
+                   for s, f in zip(sets, share)])
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
     history = []
     for _ in range(epochs):

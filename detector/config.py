@@ -131,9 +131,6 @@ class ModelConfig:
     # refined region features, adding a correction to the classifier's logit); fitted on the frozen
     # detector by scripts/fit_rescorer.py, left unchanged by `detector train` (detector.rescoring)
     rescoring_head: bool = False
-    # the re-scorer also reads each detection's pixels: the image over 1.25 Q resampled to
-    # detector.heads.RESCORING_CROP_PX square, through a small CNN of its own (detector.rescoring)
-    rescoring_crops: bool = False
     # beyond the paper: a second-stage refinement of the final ellipses (a small CNN over the same
     # region features and the ellipse in its square Q, moving its centre and scaling its axes); fitted
     # on the frozen detector by scripts/fit_rescorer.py --head refiner (detector.ellipse_refinement)

@@ -14,7 +14,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models.detection.faster_rcnn import TwoMLPHead
-from torchvision.ops import roi_align
 
 from .config import ModelConfig
 
@@ -178,49 +177,20 @@ class EllipseHead(nn.Module):
         return out
 
 
-#: the side of a detection's pixel crop for the re-scorer (px), and the crop's side over Q_l
-RESCORING_CROP_PX = 32
-RESCORING_CROP_CONTEXT = 1.25
-
-
-def detection_crops(images: Tensor, squares: Tensor, image_index: Tensor | None = None,
-                    size: int = RESCORING_CROP_PX, context: float = RESCORING_CROP_CONTEXT) -> Tensor:
-    """``(N, 3, size, size)``: the (normalised) ``images`` (B, 3, H, W) over each detection's square Q
-    (``squares`` (N, 3) ``(Q_x, Q_y, Q_l)`` px) grown ``context`` times about its centre, bilinearly
-    resampled (RoIAlign with pixel centres at integers, the project's convention, so not ``aligned``;
-    outside the image: 0, the mean colour). ``image_index`` (N,): the image of each square (default:
-    all the first)."""
-    half = 0.5 * context * squares[:, 2]
-    boxes = torch.stack([squares[:, 0] - half, squares[:, 1] - half, squares[:, 0] + half, squares[:, 1] + half], 1)
-    idx = image_index if image_index is not None else torch.zeros(len(squares), device=squares.device)
-    rois = torch.cat([idx.to(boxes.dtype)[:, None], boxes], dim=1).to(images.dtype)
-    return roi_align(images, rois, (size, size), spatial_scale=1.0, sampling_ratio=2, aligned=False)
-
-
 class RescoringHead(nn.Module):
     """Second-stage re-scorer of final detections (beyond the paper; :mod:`detector.rescoring`).
 
     Input: the ellipse stage's two RoIs over the (zero-padded) square Q of each detection, the 7x7
-    f_r and the 14x14 map average-pooled to 7x7, stacked to ``(N, 2C, 7, 7)`` (:meth:`inputs`); with
-    ``crops``, also its pixels (:func:`detection_crops`, ``(N, 3, 32, 32)``) through a small CNN of
-    their own, whose pooled features join the MLP's. Two 3x3 conv layers and an MLP give a logit
-    correction ``delta`` (N,), added to the classifier's calibrated logit. The output layer starts at
-    zero, so an unfitted head leaves every score as it was.
+    f_r and the 14x14 map average-pooled to 7x7, stacked to ``(N, 2C, 7, 7)`` (:meth:`inputs`).
+    Two 3x3 conv layers and an MLP give a logit correction ``delta`` (N,), added to the
+    classifier's calibrated logit. The output layer starts at zero, so an unfitted head leaves
+    every score as it was.
     """
 
-    def __init__(self, channels: int, width: int = 32, hidden: int = 128, roi_size: int = 7, crops: bool = False):
+    def __init__(self, channels: int, width: int = 32, hidden: int = 128, roi_size: int = 7):
         super().__init__()
-        self.reads_crops = bool(crops)
         self.net = nn.Sequential(conv_bn_relu(2 * channels, width), conv_bn_relu(width, width), nn.Flatten(1),
                                  linear_bn_relu(width * roi_size * roi_size, hidden), nn.Dropout(0.3))
-        if self.reads_crops:
-            # 32 -> 16 -> 8 -> 4 px, then the 4x4 map flattened (where in the crop matters: its centre
-            # is the detection's)
-            self.pixels = nn.Sequential(
-                conv_bn_relu(3, 16), nn.MaxPool2d(2), conv_bn_relu(16, 32), nn.MaxPool2d(2),
-                conv_bn_relu(32, 64), nn.MaxPool2d(2), conv_bn_relu(64, 64), nn.Flatten(1),
-                linear_bn_relu(64 * (RESCORING_CROP_PX // 8) ** 2, hidden), nn.Dropout(0.3))
-            self.joint = linear_bn_relu(2 * hidden, hidden)
         self.delta = nn.Linear(hidden, 1)
         nn.init.zeros_(self.delta.weight)
         nn.init.zeros_(self.delta.bias)
@@ -230,13 +200,8 @@ class RescoringHead(nn.Module):
         """``(N, 2C, 7, 7)``: f_r beside the 14x14 RoI average-pooled to its size."""
         return torch.cat([f7, F.adaptive_avg_pool2d(f14, f7.shape[-2:])], dim=1)
 
-    def forward(self, x: Tensor, crops: Tensor | None = None) -> Tensor:
-        h = self.net(x)
-        if self.reads_crops:
-            if crops is None:
-                raise ValueError("this re-scorer reads pixel crops (detection_crops); none were given")
-            h = self.joint(torch.cat([h, self.pixels(crops.to(x.dtype))], dim=1))
-        return self.delta(h)[:, 0]
+    def forward(self, x: Tensor) -> Tensor:
+        return self.delta(self.net(x))[:, 0]
 
 
 class EllipseRefinerHead(nn.Module):

@@ -32,7 +32,7 @@ from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_refinement import ellipse_code, refine_ellipses
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
-from .heads import EllipseHead, EllipseRefinerHead, RefinementBoxHead, RescoringHead, detection_crops
+from .heads import EllipseHead, EllipseRefinerHead, RefinementBoxHead, RescoringHead
 from .losses import (angle_vector_loss, ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss,
                      occlusion_loss)
 from .targets import check_targets
@@ -146,7 +146,7 @@ class EllipseRoIHeads(RoIHeads):
                    box_batch_size_per_image=config.box_batch_size_per_image, score_thresh=config.score_thresh,
                    nms_thresh=config.nms_thresh, detections_per_img=config.detections_per_img,
                    angle_vector_loss_weight=config.angle_vector_loss_weight,
-                   rescorer=RescoringHead(channels, crops=config.rescoring_crops) if config.rescoring_head else None,
+                   rescorer=RescoringHead(channels) if config.rescoring_head else None,
                    refiner=EllipseRefinerHead(channels) if config.ellipse_refiner_head else None)
 
     def refined_boxes(self, box_regression: Tensor, proposals: list[Tensor],
@@ -162,9 +162,7 @@ class EllipseRoIHeads(RoIHeads):
         return out
 
     def forward(self, features: dict[str, Tensor], proposals: list[Tensor], image_shapes: list[tuple[int, int]],
-                targets: list[dict[str, Tensor]] | None = None, images: Tensor | None = None):
-        """torchvision's RoIHeads forward; ``images`` (B, 3, H, W), the normalised batch the features
-        come from, is read only by a re-scorer with pixel crops (and when recording its inputs)."""
+                targets: list[dict[str, Tensor]] | None = None):
         if self.training:
             proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
         box_regression = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
@@ -206,11 +204,10 @@ class EllipseRoIHeads(RoIHeads):
                 resid = ellipse_offset_residuals(pred_offsets, target_offsets, rectify)
                 losses["loss_sigma"] = laplace_nll_loss(resid, out["laplace_scales"][pos], n, term_mask)
             return [], losses
-        return self.postprocess(out, refined, regions, squares, f14, f7, images), {}
+        return self.postprocess(out, refined, regions, squares, f14, f7), {}
 
     def postprocess(self, out: dict[str, Tensor], refined: list[Tensor], regions: list[Tensor],
-                    squares: Tensor, f14: Tensor, f7: Tensor,
-                    images: Tensor | None = None) -> list[dict[str, Tensor]]:
+                    squares: Tensor, f14: Tensor, f7: Tensor) -> list[dict[str, Tensor]]:
         """Per image: the detections above ``score_thresh`` after NMS (by the classifier's score), at
         most ``detections_per_img``; with a re-scorer their scores are then its corrected ones, with a
         refiner their ellipses its refined ones (and ``head_ellipses`` the ellipse head's own)."""
@@ -224,12 +221,9 @@ class EllipseRoIHeads(RoIHeads):
         ellipses = self.coder.decode(offsets, squares)
         sigmas = self.coder.sigmas(out["offsets"], out["laplace_scales"], squares) if "laplace_scales" in out else None
         counts = [len(r) for r in regions]
-        wants_crops = self.record_rescoring_inputs or (self.rescorer is not None and self.rescorer.reads_crops)
-        if wants_crops and images is None:
-            raise ValueError("the re-scorer reads pixel crops: pass the normalised images to the RoI heads")
         results = []
         start = 0
-        for b, (boxes, cnt) in enumerate(zip(refined, counts)):
+        for boxes, cnt in zip(refined, counts):
             sl = slice(start, start + cnt)
             start += cnt
             sc, el = scores[sl], ellipses[sl]
@@ -241,12 +235,10 @@ class EllipseRoIHeads(RoIHeads):
             if self.rescorer is not None or self.refiner is not None or self.record_rescoring_inputs:
                 idx = keep + sl.start
                 x = RescoringHead.inputs(f14[idx], f7[idx])
-                crops = detection_crops(images[b:b + 1], squares[idx]) if wants_crops else None
                 if self.record_rescoring_inputs:
                     det["rescoring_inputs"], det["base_logits"], det["squares"] = x, z[idx], squares[idx]
-                    det["rescoring_crops"] = crops
                 if self.rescorer is not None and len(idx):
-                    det["scores"] = torch.sigmoid(z[idx] + self.rescorer(x, crops).to(z.dtype))
+                    det["scores"] = torch.sigmoid(z[idx] + self.rescorer(x).to(z.dtype))
                 if self.refiner is not None:
                     # the ellipse head's own ellipses stay beside the refined ones: inference decides
                     # with them which detections are one object and what scale an image needs
@@ -357,8 +349,7 @@ class EllipseRCNN(nn.Module):
                 t["ellipses"] = _scale_ellipses(t["ellipses"].to(torch.float32), rx, ry)
         features = self.backbone(image_list.tensors)
         proposals, rpn_losses = self.rpn(image_list, features, targets_t)
-        detections, roi_losses = self.roi_heads(features, proposals, image_list.image_sizes, targets_t,
-                                                images=image_list.tensors)
+        detections, roi_losses = self.roi_heads(features, proposals, image_list.image_sizes, targets_t)
         if self.training:
             return {**rpn_losses, **roi_losses}
         detections = self.transform.postprocess(detections, image_list.image_sizes, original_sizes)

@@ -53,7 +53,6 @@ class RescoringSamples:
     codes: torch.Tensor | None = None  # (N, 6) float32: the ellipse in its square Q (ellipse_code)
     targets: torch.Tensor | None = None  # (N, 5) float32: refinement targets, NaN rows: none
     gt_radii: torch.Tensor | None = None  # (N,) float32: sqrt(a b) of the target's GT over Q_l, NaN: none
-    crops: torch.Tensor | None = None  # (N, 3, 32, 32) float16: heads.detection_crops of each detection
 
 
 def label_detections(scores: np.ndarray, pred_ellipses: np.ndarray, pred_boxes: np.ndarray,
@@ -78,8 +77,7 @@ def label_detections(scores: np.ndarray, pred_ellipses: np.ndarray, pred_boxes: 
 @torch.no_grad()
 def detections_with_inputs(model: torch.nn.Module, image: np.ndarray) -> dict[str, torch.Tensor]:
     """The final detections of ``model`` (eval mode, image_size 0) on one RGB uint8 image at its own
-    pixels, with their re-scorer inputs, pixel crops and base logits (``rescoring_inputs``,
-    ``rescoring_crops``, ``base_logits``)."""
+    pixels, with their re-scorer inputs and base logits (``rescoring_inputs``, ``base_logits``)."""
     heads = model.roi_heads
     heads.record_rescoring_inputs = True
     try:
@@ -97,7 +95,7 @@ def collect_samples(model: torch.nn.Module, records: list[ImageRecord], fruit_px
     rng = rng or np.random.default_rng(0)
     diam = [object_diameters(r.boxes, r.ellipses) for r in records if len(r.boxes)]
     set_median = float(np.median(np.concatenate(diam))) if diam else fruit_px
-    xs, zs, labels, codes, targets, radii, crops, n_gt = [], [], [], [], [], [], [], 0
+    xs, zs, labels, codes, targets, radii, n_gt = [], [], [], [], [], [], 0
     for rec in records:
         image = read_image_rgb(rec.path)
         h, w = image.shape[:2]
@@ -121,10 +119,9 @@ def collect_samples(model: torch.nn.Module, records: list[ImageRecord], fruit_px
             codes.append(ellipse_code(ell, squares))
             targets.append(torch.from_numpy(tgt).float())
             radii.append(torch.from_numpy(rad).float())
-            crops.append(det["rescoring_crops"].half())
             n_gt += len(rec.boxes)
     return RescoringSamples(torch.cat(xs), torch.cat(zs), torch.cat(labels), n_gt, torch.cat(codes),
-                            torch.cat(targets), torch.cat(radii), torch.cat(crops))
+                            torch.cat(targets), torch.cat(radii))
 
 
 def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int = 3, lr: float = 1e-3,
@@ -132,17 +129,14 @@ def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int 
                  set_weights: list[float] | None = None) -> list[float]:
     """Fit ``head`` (in place) by binary cross-entropy of ``sigmoid(base_logit + delta)`` against the
     labels, each set carrying a total weight in proportion to ``set_weights`` (default: the same),
-    AdamW, horizontal flips of the feature maps (an image flip, to first order) and of the pixel
-    crops. Returns the mean loss of each epoch."""
+    AdamW, horizontal flips of the feature maps (an image flip, to first order). Returns the mean
+    loss of each epoch."""
     share = np.asarray(set_weights if set_weights is not None else [1.0] * len(sets), dtype=float)
     if len(share) != len(sets) or not (share > 0).all():
         raise ValueError(f"set_weights must be {len(sets)} positive numbers, got {set_weights}")
     share = share / share.sum()
     gen = torch.Generator().manual_seed(seed)
     x = torch.cat([s.inputs for s in sets])
-    if head.reads_crops and any(s.crops is None for s in sets):
-        raise ValueError("this re-scorer reads pixel crops: collect the samples again (they have none)")
-    crops = torch.cat([s.crops for s in sets]) if head.reads_crops else None
     z = torch.cat([s.base_logits for s in sets])
     y = torch.cat([s.labels for s in sets]).float()
     w = torch.cat([torch.full((len(s.labels),), float(f) * len(y) / max(len(s.labels), 1))
@@ -158,11 +152,9 @@ def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int 
             if len(idx) < 2:  # BatchNorm needs two rows
                 continue
             xb = x[idx].float()
-            cb = crops[idx].float() if crops is not None else None
             if torch.rand(1, generator=gen).item() < 0.5:
                 xb = xb.flip(-1)
-                cb = cb.flip(-1) if cb is not None else None
-            loss = F.binary_cross_entropy_with_logits(z[idx] + head(xb, cb), y[idx], weight=w[idx])
+            loss = F.binary_cross_entropy_with_logits(z[idx] + head(xb), y[idx], weight=w[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()

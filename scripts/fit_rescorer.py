@@ -66,6 +66,14 @@ def parse_jitters(text: str) -> tuple[float, ...]:
     return out
 
 
+def parse_train_set(text: str) -> tuple[str, tuple[float, ...] | None]:
+    """``--train-set ANNOTATIONS[@JITTERS]``: the path and its own jitters (None: ``--jitters``)."""
+    path, sep, jit = text.rpartition("@")
+    if not sep or not jit or any(c not in "0123456789.," for c in jit):
+        return text, None
+    return path, parse_jitters(jit)
+
+
 def parse_set_weights(text: str | None, n_sets: int) -> list[float]:
     """``--set-weights``: one positive number per ``--train-set`` (default: all 1)."""
     if text is None:
@@ -81,10 +89,10 @@ def parse_set_weights(text: str | None, n_sets: int) -> list[float]:
 
 
 def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], max_images: int | None,
-                cache_dir: Path | None, weights_sha: str, keep_crops: bool = True) -> RescoringSamples:
+                cache_dir: Path | None, weights_sha: str) -> RescoringSamples:
     """One set's samples at each jitter, each from ``cache_dir`` when collected before with the same
     weights, set, jitter, place in the list (a random jitter draws from a seed of its place) and
-    refiner (on or off in ``model``). ``keep_crops`` False drops the pixel crops (memory)."""
+    refiner (on or off in ``model``)."""
     where = Path(path).resolve().parent
     records = None
     parts = []
@@ -94,8 +102,7 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
                              f"|refined{refined}".encode()).hexdigest()
         cached = cache_dir / f"{where.parent.name}_{where.name}_j{jitter:g}_{key[:12]}.pt" if cache_dir else None
         if cached is not None and cached.exists():
-            part = RescoringSamples(**torch.load(cached))
-            parts.append(part if keep_crops else dataclasses.replace(part, crops=None))
+            parts.append(RescoringSamples(**torch.load(cached)))
             continue
         if records is None:
             records = read_ellipse_coco(path, require_ellipse=False)[:max_images]
@@ -105,12 +112,11 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
             tmp = cached.with_suffix(".tmp")
             torch.save(dataclasses.asdict(samples), tmp)
             tmp.replace(cached)
-        parts.append(samples if keep_crops else dataclasses.replace(samples, crops=None))
+        parts.append(samples)
     return RescoringSamples(torch.cat([p.inputs for p in parts]), torch.cat([p.base_logits for p in parts]),
                             torch.cat([p.labels for p in parts]), sum(p.n_gt for p in parts),
                             torch.cat([p.codes for p in parts]), torch.cat([p.targets for p in parts]),
-                            torch.cat([p.gt_radii for p in parts]),
-                            torch.cat([p.crops for p in parts]) if keep_crops else None)
+                            torch.cat([p.gt_radii for p in parts]))
 
 
 def refinement_rows(s: RescoringSamples, min_iou: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
@@ -175,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)
     jitters = parse_jitters(args.jitters)
+    train_sets = [parse_train_set(t) for t in args.train_set]
     set_weights = parse_set_weights(args.set_weights, len(args.train_set))  # checked before the long collection
     weights = load_weights(args.weights)
     config = weights.config
@@ -190,8 +197,8 @@ def run(args: argparse.Namespace) -> int:
     cache = Path(args.cache_dir) if args.cache_dir else None
     fruit_px = float(config.fruit_px)
     sets = []
-    for path in args.train_set:
-        s = samples_for(model, path, fruit_px, jitters, args.max_images, cache, sha, keep_crops=args.crops)
+    for path, set_jitters in train_sets:
+        s = samples_for(model, path, fruit_px, set_jitters or jitters, args.max_images, cache, sha)
         print(f"{path}: {len(s.labels)} detections, {int(s.labels.sum())} true, {s.n_gt} objects", file=sys.stderr)
         sets.append(s)
     if args.collect_only:
@@ -206,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         losses = fit_refiner(head, rows, epochs=args.epochs, lr=args.lr, seed=args.seed)
         n_fit = int(sum(len(r[2]) for r in rows))
     else:
-        head = RescoringHead(config.fpn_channels, crops=args.crops)
+        head = RescoringHead(config.fpn_channels)
         losses = fit_rescorer(head, sets, epochs=args.epochs, lr=args.lr, seed=args.seed,
                               set_weights=set_weights)
         n_fit = int(sum(len(s.labels) for s in sets))
@@ -215,27 +222,24 @@ def run(args: argparse.Namespace) -> int:
     dtype = state["roi_heads.ellipse_head.cls_score.weight"].dtype
     for k, v in head.state_dict().items():
         state[f"{prefix}.{k}"] = v.to(dtype) if v.is_floating_point() else v
-    new_config = dataclasses.replace(config, **{switch: True},
-                                     **({"rescoring_crops": args.crops} if args.head == "rescorer" else {}))
+    new_config = dataclasses.replace(config, **{switch: True})
     meta = {**weights.metadata, f"{args.head}_fit": {
         "from": str(args.weights), "from_sha256": sha, "train_sets": list(args.train_set),
         "detections": n_fit, "jitters": list(jitters), "epochs": args.epochs,
         **({"min_iou": args.min_iou} if args.head == "refiner" else
-           {"crops": args.crops, "set_weights": set_weights}),
+           {"set_weights": set_weights}),
         "lr": args.lr, "seed": args.seed, "epoch_losses": [round(v, 5) for v in losses],
         "command": "python scripts/fit_rescorer.py " + " ".join(sys.argv[1:])}}
     save_weights(args.out, state, new_config, meta)
     print(f"wrote {args.out} ({args.head} fitted on {n_fit} detections)")
     for path in args.eval_set or []:
-        s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha, keep_crops=args.crops)
+        s = samples_for(model, path, fruit_px, (1.0,), args.max_images, cache, sha)
         if args.head == "refiner":
             print(f"{path}: {refinement_summary(head, s)}")
             continue
         labels = s.labels.numpy()
         with torch.no_grad():
-            after = torch.sigmoid(s.base_logits + torch.cat([
-                head(s.inputs[i:i + 1024].float(), s.crops[i:i + 1024].float() if args.crops else None)
-                for i in range(0, len(s.labels), 1024)])).numpy()
+            after = torch.sigmoid(s.base_logits + head(s.inputs.float())).numpy()
         before = torch.sigmoid(s.base_logits).numpy()
         print(f"{path}: before: {ranking_summary(before, labels, s.n_gt)}; "
               f"after: {ranking_summary(after, labels, s.n_gt)}")
@@ -246,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--weights", required=True, help="a native-scale Ellipse R-CNN weights file")
     p.add_argument("--head", choices=sorted(HEADS), default="rescorer", help="which head to fit (default rescorer)")
-    p.add_argument("--train-set", action="append", required=True, help="COCO+ellipse annotations (repeatable)")
+    p.add_argument("--train-set", action="append", required=True,
+                   help="COCO+ellipse annotations (repeatable); ANNOTATIONS@1,0 gives that set its own --jitters")
     p.add_argument("--out", help="the weights file to write (with its .json)")
     p.add_argument("--jitters", default="1,0,3",
                    help="scale jitters per image, 0 = random in [0.7, 1.4] (default 1,0,3)")
@@ -254,8 +259,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-iou", type=float, default=0.6,
                    help="refiner: fit on the detections whose ellipse's box overlaps its target's at least this "
                         "much (default 0.6; the corrections of good detections are what the pipeline keeps)")
-    p.add_argument("--crops", action="store_true",
-                   help="re-scorer: also read each detection's pixels (model.rescoring_crops)")
     p.add_argument("--set-weights", help="re-scorer: the relative total weight of each --train-set in the loss, "
                                           "comma-separated in their order (default: all the same)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from detector.heads import RESCORING_CROP_PX, RescoringHead, detection_crops
+from detector.heads import RescoringHead
 from detector.model import build_model
 from detector.rescoring import RescoringSamples, detections_with_inputs, fit_rescorer, label_detections
 from detector.weights_io import build_model_from_weights, load_weights, save_weights
@@ -36,16 +36,13 @@ def test_labels_match_whole_ellipses_by_their_box_and_box_only_objects_by_the_vi
     assert label_detections(scores, pred_e, pred_b, np.zeros((0, 5)), np.zeros((0, 4))).tolist() == [False] * 4
 
 
-@pytest.mark.parametrize("switches, prefix, atol", [
-    ({"rescoring_head": True}, "roi_heads.rescorer.", 1e-6),
-    ({"rescoring_head": True, "rescoring_crops": True}, "roi_heads.rescorer.", 1e-6),
-    ({"ellipse_refiner_head": True}, "roi_heads.refiner.", 1e-5)])
-def test_an_unfitted_second_stage_head_leaves_every_detection_as_it_was(switches, prefix, atol):
-    """The re-scorer (with or without pixel crops) and the ellipse refiner
-    (detector.ellipse_refinement) all start neutral."""
+@pytest.mark.parametrize("switch, prefix, atol", [("rescoring_head", "roi_heads.rescorer.", 1e-6),
+                                                  ("ellipse_refiner_head", "roi_heads.refiner.", 1e-5)])
+def test_an_unfitted_second_stage_head_leaves_every_detection_as_it_was(switch, prefix, atol):
+    """The re-scorer and the ellipse refiner (detector.ellipse_refinement) both start neutral."""
     torch.manual_seed(0)
     base = build_model(NATIVE).eval()
-    with_head = build_model(replace(NATIVE, **switches)).eval()
+    with_head = build_model(replace(NATIVE, **{switch: True})).eval()
     missing = with_head.load_state_dict(base.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith(prefix) for k in missing)
     image, _ = draw_scene(0)
@@ -74,44 +71,6 @@ def test_a_fitted_rescorer_changes_scores_only_and_records_its_inputs():
     assert torch.allclose(torch.sigmoid(plain["base_logits"]), plain["scores"], atol=1e-6)
     assert torch.allclose(raised["scores"], torch.sigmoid(plain["base_logits"] + 1.5), atol=1e-5)
     assert torch.equal(raised["boxes"], plain["boxes"]) and torch.equal(raised["ellipses"], plain["ellipses"])
-
-
-def test_detection_crops_resample_the_square_grown_by_its_context_with_zeros_outside():
-    h, w = 60, 80
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
-    images = torch.stack([xs, ys, xs + ys])[None].repeat(2, 1, 1, 1)  # pixel centres at integers
-    images[1] *= -1
-    squares = torch.tensor([[40.0, 30.0, 16.0], [40.0, 30.0, 16.0], [-50.0, -50.0, 10.0]])
-    crops = detection_crops(images, squares, torch.tensor([0, 1, 0]), size=8, context=1.25)
-    assert crops.shape == (3, 3, 8, 8)
-    # the crop spans 20 px about (40, 30): its 8 samples at 40 - 10 + 2.5 (k + 0.5), k = 0..7
-    expect = 40 - 10 + 2.5 * (torch.arange(8) + 0.5)
-    assert torch.allclose(crops[0, 0, 3], expect, atol=1e-4)
-    assert torch.allclose(crops[0, 1, :, 5], expect - 10, atol=1e-4)
-    assert torch.allclose(crops[1], -crops[0])  # each square reads its own image
-    assert torch.equal(crops[2], torch.zeros(3, 8, 8))  # wholly outside the image: the mean colour, 0
-    assert detection_crops(images, squares[:1]).shape == (1, 3, RESCORING_CROP_PX, RESCORING_CROP_PX)
-
-
-def test_a_crop_reading_rescorer_learns_what_only_the_pixels_carry():
-    g = torch.Generator().manual_seed(0)
-    n = 500
-    labels = torch.rand(n, generator=g) < 0.4
-    crops = torch.randn(n, 3, RESCORING_CROP_PX, RESCORING_CROP_PX, generator=g)
-    crops[:, 0, 12:20, 12:20] += 1.5 * labels[:, None, None].float()  # a red centre marks the true ones
-    samples = RescoringSamples(torch.randn(n, 8, 7, 7, generator=g).half(), torch.zeros(n), labels,
-                               int(labels.sum()), crops=crops.half())
-    head = RescoringHead(4, crops=True)
-    losses = fit_rescorer(head, [samples], epochs=6, lr=3e-3)
-    assert losses[-1] < losses[0]
-    with torch.no_grad():
-        p = torch.sigmoid(head(samples.inputs.float(), samples.crops.float()))
-    auc = (p[labels][:, None] > p[~labels][None, :]).float().mean()
-    assert float(auc) > 0.95
-    with pytest.raises(ValueError, match="pixel crops"):
-        head(samples.inputs.float())
-    with pytest.raises(ValueError, match="collect the samples again"):
-        fit_rescorer(head, [replace(samples, crops=None)], epochs=1)
 
 
 def test_set_weights_decide_between_two_sets_that_disagree():
@@ -181,17 +140,15 @@ def test_fit_script_adds_the_head_and_changes_only_the_scores(tmp_path):
         d1 = build_model_from_weights(out)[0]([image])[0]
     assert torch.equal(d0["boxes"], d1["boxes"]) and torch.allclose(d0["ellipses"], d1["ellipses"])
     assert not torch.allclose(d0["scores"], d1["scores"])
-    # the pixel-reading re-scorer, from the same cache (the crops were collected with the rest)
-    crops_out = tmp_path / "crops.safetensors"
-    r = subprocess.run(cmd[:cmd.index("--out") + 1] + [str(crops_out)] + cmd[cmd.index("--out") + 2:-2] + ["--crops"],
-                       capture_output=True, text=True, cwd=ROOT)
+    # a set at jitter 1 only (ANNOTATIONS@JITTERS), from the same cache: the first of its files
+    one_out = tmp_path / "one_jitter.safetensors"
+    one_cmd = [sys.executable, str(ROOT / "scripts" / "fit_rescorer.py"), "--weights", str(src),
+               "--train-set", f"{ann}@1", "--out", str(one_out), "--epochs", "2",
+               "--cache-dir", str(tmp_path / "cache")]
+    r = subprocess.run(one_cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
-    fitted = load_weights(crops_out)
-    assert fitted.config == replace(before.config, rescoring_head=True, rescoring_crops=True)
-    assert any(k.startswith("roi_heads.rescorer.pixels.") for k in fitted.state_dict)
-    with torch.no_grad():
-        d2 = build_model_from_weights(crops_out)[0]([image])[0]
-    assert torch.equal(d0["boxes"], d2["boxes"]) and not torch.allclose(d0["scores"], d2["scores"])
+    one = load_weights(one_out).metadata["rescorer_fit"]
+    assert 0 < one["detections"] < after.metadata["rescorer_fit"]["detections"] and one["set_weights"] == [1.0]
     assert len(list((tmp_path / "cache").glob("*.pt"))) == 3
     # bad jitters or set weights: one line naming the option, nothing written
     for option, value in (("--jitters", "1,x"), ("--set-weights", "1,2")):

@@ -9,11 +9,12 @@ or, with ``--head refiner``, the refinement of the final ellipses (detector.elli
         [--eval-set ../shared/data/real/acfr_apples/val/annotations.json ...]
 
 Each training image is run through the frozen detector at the scale that brings its median object to
-the model's ``fruit_px``, times each of ``--jitters`` (0: one drawn log-uniformly from [0.7, 1.4]);
-its final detections, labelled as the evaluation matches them, train a fresh
-:class:`detector.heads.RescoringHead` (every set weighted equally). The output is the input model
-with ``rescoring_head`` on and the fitted head; every other tensor and the rest of its config are
-kept (recalibrate its scores afterwards: ``python -m eval calibrate-scores``). ``--cache-dir`` keeps
+the model's ``fruit_px``, times each of ``--jitters`` (0: one drawn log-uniformly from [0.7, 1.4]; a
+set given as ``ANNOTATIONS@1,0`` uses its own); its final detections (with the model's ellipse
+refiner, if it has one: the ellipses the evaluation sees), labelled as the evaluation matches them,
+train a fresh :class:`detector.heads.RescoringHead` (each set carrying the same total weight, or those
+of ``--set-weights``). The output is the input model with ``rescoring_head`` on and the fitted
+head; every other tensor and the rest of its config are kept (recalibrate its scores afterwards: ``python -m eval calibrate-scores``). ``--cache-dir`` keeps
 each set's collected detections (one file per set and jitter, keyed by the weights), so sets can be collected by
 separate processes (``--collect-only``) and a refit is quick. Use training sets only: validation
 splits judge the result; ``--eval-set`` prints, per validation set (at jitter 1), the detection AP at
@@ -22,7 +23,9 @@ radius and the mean ellipse-box IoU of the detections with a target, before and 
 
 ``--head refiner`` fits a fresh :class:`detector.heads.EllipseRefinerHead` on the detections with a
 refinement target (a GT ellipse at box IoU >= 0.4) and writes the model with ``ellipse_refiner_head``
-on; the re-scorer, if any, is kept. Both heads learn from the same collected detections (the same cache).
+on; the re-scorer, if any, is kept. The refiner learns from the ellipse head's own ellipses (collected
+with the refiner off), the re-scorer from the refined ones: a model with a refiner has separate cache
+files for the two.
 """
 from __future__ import annotations
 

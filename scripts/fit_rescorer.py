@@ -13,13 +13,14 @@ the model's ``fruit_px``, times each of ``--jitters`` (0: one drawn log-uniforml
 set given as ``ANNOTATIONS@1,0`` uses its own); its final detections (with the model's ellipse
 refiner, if it has one: the ellipses the evaluation sees), labelled as the evaluation matches them,
 train a fresh :class:`detector.heads.RescoringHead` (each set carrying the same total weight, or those
-of ``--set-weights``). The output is the input model with ``rescoring_head`` on and the fitted
-head; every other tensor and the rest of its config are kept (recalibrate its scores afterwards:
-``python -m eval calibrate-scores``). ``--cache-dir`` keeps each set's collected detections (one file
-per set and jitter, keyed by the weights), so sets can be collected by separate processes
-(``--collect-only``) and a refit is quick. Use training sets only: validation splits judge the result; ``--eval-set`` prints, per validation set (at jitter 1), the detection AP at
-IoU 0.5 and the best F1 before and after (for the refiner: the median centre error over the GT's
-radius and the mean ellipse-box IoU of the detections with a target, before and after).
+of ``--set-weights``). The output is the input model with ``rescoring_head`` on and the fitted head;
+every other tensor and the rest of its config are kept (recalibrate its scores afterwards: ``python -m
+eval calibrate-scores``). ``--cache-dir`` keeps each set's collected detections (one file per set and
+jitter, keyed by the weights), so sets can be collected by separate processes (``--collect-only``) and
+a refit is quick. Use training sets only: validation splits judge the result; ``--eval-set`` prints,
+per validation set (at jitter 1), the detection AP at IoU 0.5 and the best F1 before and after (for
+the refiner: the median centre error over the GT's radius and the mean ellipse-box IoU of the
+detections with a target, before and after).
 
 ``--head refiner`` fits a fresh :class:`detector.heads.EllipseRefinerHead` on the detections with a
 refinement target (a GT ellipse at box IoU >= 0.4) and writes the model with ``ellipse_refiner_head``

@@ -100,8 +100,8 @@ def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], m
     where = Path(path).resolve().parent
     records = None
     parts = []
+    refined = model.roi_heads.refiner is not None
     for k, jitter in enumerate(jitters):
-        refined = model.roi_heads.refiner is not None
         key = hashlib.sha256(f"v{CACHE_VERSION}|{weights_sha}|{Path(path).resolve()}|{jitter}|{k}|{max_images}"
                              f"|refined{refined}".encode()).hexdigest()
         cached = cache_dir / f"{where.parent.name}_{where.name}_j{jitter:g}_{key[:12]}.pt" if cache_dir else None

@@ -107,13 +107,38 @@ def test_fit_learns_a_correction_that_the_features_carry_and_weighs_sets_equally
     good = samples(600, True)
     head = RescoringHead(4)
     losses = fit_rescorer(head, [good, samples(60, False)], epochs=6, lr=3e-3)
-    with pytest.raises(ValueError, match="set_weights"):
-        fit_rescorer(RescoringHead(4), [good], set_weights=[1.0, 2.0])
     assert losses[-1] < losses[0]
     with torch.no_grad():
         p = torch.sigmoid(head(good.inputs.float()))
     auc = (p[good.labels][:, None] > p[~good.labels][None, :]).float().mean()
     assert float(auc) > 0.95
+    with pytest.raises(ValueError, match="set_weights"):
+        fit_rescorer(RescoringHead(4), [good], set_weights=[1.0, 2.0])
+
+
+def test_the_rescorer_learns_from_the_refined_ellipses_the_refiner_from_the_heads_own(tmp_path):
+    torch.manual_seed(0)
+    config = replace(NATIVE, ellipse_refiner_head=True)
+    model = build_model(config).eval()
+    with torch.no_grad():  # every centre 3 x 0.05 Q_l to the right (the correction's clamp)
+        model.roi_heads.refiner.corrections.bias.copy_(torch.tensor([5.0, 0.0, 0.0, 0.0, 0.0]))
+    src = tmp_path / "model.safetensors"
+    save_weights(src, model, config, {})
+    ann = write_tiny_coco(tmp_path / "set", 3, seed=3)
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, str(ROOT / "scripts" / "fit_rescorer.py"), "--weights", str(src), "--train-set",
+           f"{ann}@1", "--cache-dir", str(cache), "--collect-only"]
+    samples = {}
+    for head in ("refiner", "rescorer"):
+        before = set(cache.glob("*.pt"))
+        r = subprocess.run(cmd + ["--head", head], capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        (new,) = set(cache.glob("*.pt")) - before  # a cache file of its own
+        samples[head] = RescoringSamples(**torch.load(new))
+    own, refined = samples["refiner"], samples["rescorer"]
+    assert len(own.labels) > 0 and torch.equal(own.base_logits, refined.base_logits)  # the same detections
+    assert torch.allclose(refined.codes[:, 0] - own.codes[:, 0], torch.full((len(own.labels),), 0.15), atol=1e-3)
+    assert torch.allclose(refined.codes[:, 1:], own.codes[:, 1:], atol=1e-4)
 
 
 def test_fit_script_adds_the_head_and_changes_only_the_scores(tmp_path):

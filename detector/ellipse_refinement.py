@@ -54,11 +54,14 @@ def ellipse_code(ellipses: Tensor, squares: Tensor) -> Tensor:
                         torch.cos(2 * ellipses[:, 4]), torch.sin(2 * ellipses[:, 4])], dim=1)
 
 
-def refine_ellipses(ellipses: Tensor, squares: Tensor, outputs: Tensor) -> Tensor:
+def refine_ellipses(ellipses: Tensor, squares: Tensor, outputs: Tensor, clamp: bool = True) -> Tensor:
     """The ellipses ``(N, 5)`` moved by the head's ``outputs`` ``(N, 5)`` (normalised corrections,
-    clamped to +-:data:`MAX_CORRECTION`): ``c += (o_x, o_y) * 0.05 Q_l``, ``a *= exp(0.1 o_a)``,
-    ``b *= exp(0.1 o_b)``, ``theta += 0.2 o_theta``; normalised again (``a >= b``, theta wrapped)."""
-    o = outputs.to(ellipses.dtype).clamp(-MAX_CORRECTION, MAX_CORRECTION)
+    clamped to +-:data:`MAX_CORRECTION` unless ``clamp`` is False): ``c += (o_x, o_y) * 0.05 Q_l``,
+    ``a *= exp(0.1 o_a)``, ``b *= exp(0.1 o_b)``, ``theta += 0.2 o_theta``; normalised again (``a >= b``,
+    theta wrapped)."""
+    o = outputs.to(ellipses.dtype)
+    if clamp:
+        o = o.clamp(-MAX_CORRECTION, MAX_CORRECTION)
     k = torch.tensor(CORRECTION_SCALES, dtype=ellipses.dtype, device=ellipses.device)
     o = o * k
     ql = squares[:, 2]
@@ -122,11 +125,8 @@ def target_ellipses(codes: Tensor, targets: Tensor) -> Tensor:
     """``(N, 5)``: what each target asks for, in the frame of the square: the code's ellipse moved by its
     target (:func:`refine_ellipses` of the unclamped target; no turn where the target has none)."""
     pred = code_ellipses(codes)
-    k = torch.tensor(CORRECTION_SCALES, dtype=pred.dtype)
-    t = torch.nan_to_num(targets.to(pred.dtype), nan=0.0) * k
-    out = torch.stack([pred[:, 0] + t[:, 0], pred[:, 1] + t[:, 1], pred[:, 2] * torch.exp(t[:, 2]),
-                       pred[:, 3] * torch.exp(t[:, 3]), pred[:, 4] + t[:, 4]], dim=1)
-    return normalize_ellipses(out)
+    unit = pred.new_tensor([[0.0, 0.0, 1.0]]).expand(len(pred), 3)
+    return refine_ellipses(pred, unit, torch.nan_to_num(targets.to(pred.dtype), nan=0.0), clamp=False)
 
 
 def sample_box_iou(codes: Tensor, targets: Tensor) -> np.ndarray:

@@ -118,28 +118,27 @@ def ellipse_similarity(image: ImageDetections, floor: float = 0.0) -> np.ndarray
     return ellipse_iou_matrix_above(image.pred_ellipses, image.gt_ellipses, floor)
 
 
+def _broadcast_box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes ``[..., 4]`` (``[x0, y0, x1, y1]``) that broadcast against each other."""
+    w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = w * h
+    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
+    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def box_iou_matrix(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     """IoU of axis-aligned boxes ``[x0, y0, x1, y1]``, ``(N, 4)`` x ``(M, 4)`` -> ``(N, M)``."""
     a = np.asarray(boxes1, float).reshape(-1, 4)
     b = np.asarray(boxes2, float).reshape(-1, 4)
-    w = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    h = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = w * h
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    return _broadcast_box_iou(a[:, None, :], b[None, :, :])
 
 
 def paired_box_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
     """IoU of each box of ``boxes1`` with the box in the same row of ``boxes2``, ``(N, 4)`` x ``(N, 4)`` -> ``(N,)``."""
-    a = np.asarray(boxes1, float).reshape(-1, 4)
-    b = np.asarray(boxes2, float).reshape(-1, 4)
-    w = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
-    h = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
-    inter = w * h
-    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    return _broadcast_box_iou(np.asarray(boxes1, float).reshape(-1, 4), np.asarray(boxes2, float).reshape(-1, 4))
 
 
 def ellipse_box_similarity(image: ImageDetections) -> np.ndarray:

@@ -23,19 +23,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from quadric_slam.errors import InputError, run_command  # noqa: E402
 
-#: the kinds whose long axis is scored (the elongated ones of the fruit scenes)
-ELONGATED = ("lemon", "mango", "pear")
 METRICS = ("position_error_cm", "size_error_percent", "long_axis_error_deg")
 
 
 def matched_objects(path: str, row: int) -> dict[tuple[str, int], dict]:
-    """``{(setting, gt_id): object record}`` of one row of an ``eval_3d`` results file."""
+    """``{(setting, gt_id): object record}`` of one row of an ``eval_3d`` results file, each record with
+    ``elongated``: whether the report calls its kind elongated (``fusion.report``; only those have a
+    long axis to score)."""
     try:
         rows = json.loads(Path(path).read_text())["rows"]
         settings = rows[row]["settings"]
-    except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+        return {(s["setting"], o["gt_id"]): {**o, "elongated": bool(
+                    s["report"].get("by_kind", {}).get(o.get("kind"), {}).get("elongated", False))}
+                for s in settings for o in s["report"]["objects"]}
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError) as exc:
         raise InputError(path, f"rows[{row}]", "settings", f"not an eval_3d results file ({exc})") from None
-    return {(s["setting"], o["gt_id"]): o for s in settings for o in s["report"]["objects"]}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     common = sorted(set(before) & set(after))
     print(f"matched: {len(before)} before, {len(after)} after, {len(common)} by both")
     for metric in METRICS:
-        keys = [k for k in common if metric != "long_axis_error_deg" or before[k]["kind"] in ELONGATED]
+        keys = [k for k in common if metric != "long_axis_error_deg" or before[k]["elongated"]]
         if not keys:
             continue
         x = np.array([before[k][metric] for k in keys], float)

@@ -192,6 +192,7 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
             "n_false": len(report["false_objects"]), "pipeline_s": seconds,
             "assoc_correct": correct, "assoc_placed": placed, "assoc_associable": associable,
             "gt_kinds_ratio": [[k, float(radii[r.id][1] / radii[r.id][2])] for r, k in zip(gt_records, kinds) if k],
+            "object_detections": [[o.id, len(o.detections)] for o in result.objects],
             "report": report}
 
 

@@ -162,10 +162,8 @@ def long_axis_row(label: str, settings: list[dict]) -> dict:
         return {"n": int(len(x)), "mean_deg": float(x.mean()) if len(x) else None,
                 "share_above_45": float((x > 45).mean()) if len(x) else None}
 
-    return {"label": label, "n": int(len(errs)),
-            "mean_deg": float(errs.mean()) if len(errs) else None,
+    return {"label": label, **stats(errs),
             "median_deg": float(np.median(errs)) if len(errs) else None,
-            "share_above_45": float((errs > 45).mean()) if len(errs) else None,
             "mean_deg_at_most_45": float(errs[errs <= 45].mean()) if (errs <= 45).any() else None,
             "by_detections": {str(k): stats(errs[views == k]) for k in sorted(set(views.tolist()))},
             "found_of_seen_in_all_views": summary["found_of_seen_in_all_views"]}

@@ -30,6 +30,7 @@ from quadric_slam.ellipse import ellipse_bbox, ellipse_shape_matrix
 
 from .ellipse_coder import normalize_ellipses
 from .heads import EllipseRefinerHead
+from .set_weights import set_row_weights
 
 #: a detection whose ellipse box overlaps a GT ellipse's box at least this much is a fitting sample
 MIN_SAMPLE_IOU = 0.4
@@ -148,7 +149,7 @@ def fit_refiner(head: EllipseRefinerHead, sets: list[tuple[Tensor, Tensor, Tenso
     known = torch.isfinite(t)
     t = torch.where(known, t, torch.zeros_like(t)).clamp(-3 * MAX_CORRECTION, 3 * MAX_CORRECTION)
     n = len(t)
-    w = torch.cat([torch.full((len(s[2]),), n / (len(sets) * max(len(s[2]), 1))) for s in sets])
+    w = set_row_weights([len(s[2]) for s in sets])
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * ((n + batch_size - 1) // batch_size)))
     history = []

@@ -36,6 +36,7 @@ from .ellipse_refinement import ellipse_code, select_refinement_targets
 from .heads import RescoringHead
 from .image_io import read_image_rgb
 from .mixed_data import object_diameters
+from .set_weights import set_row_weights
 
 #: the match criterion of the labels: box IoU at least this (the real-photo F1's)
 MATCH_IOU = 0.5
@@ -131,16 +132,11 @@ def fit_rescorer(head: RescoringHead, sets: list[RescoringSamples], epochs: int 
     labels, each set carrying a total weight in proportion to ``set_weights`` (default: the same),
     AdamW, horizontal flips of the feature maps (an image flip, to first order). Returns the mean
     loss of each epoch."""
-    share = np.asarray(set_weights if set_weights is not None else [1.0] * len(sets), dtype=float)
-    if len(share) != len(sets) or not (share > 0).all():
-        raise ValueError(f"set_weights must be {len(sets)} positive numbers, got {set_weights}")
-    share = share / share.sum()
+    w = set_row_weights([len(s.labels) for s in sets], set_weights)
     gen = torch.Generator().manual_seed(seed)
     x = torch.cat([s.inputs for s in sets])
     z = torch.cat([s.base_logits for s in sets])
     y = torch.cat([s.labels for s in sets]).float()
-    w = torch.cat([torch.full((len(s.labels),), float(f) * len(y) / max(len(s.labels), 1))
-                   for s, f in zip(sets, share)])
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
     history = []
     for _ in range(epochs):

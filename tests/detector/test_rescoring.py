@@ -12,6 +12,7 @@ import torch
 from detector.heads import RescoringHead
 from detector.model import build_model
 from detector.rescoring import RescoringSamples, detections_with_inputs, fit_rescorer, label_detections
+from detector.set_weights import set_row_weights
 from detector.weights_io import build_model_from_weights, load_weights, save_weights
 
 from .test_model import FAST, draw_scene
@@ -71,6 +72,17 @@ def test_a_fitted_rescorer_changes_scores_only_and_records_its_inputs():
     assert torch.allclose(torch.sigmoid(plain["base_logits"]), plain["scores"], atol=1e-6)
     assert torch.allclose(raised["scores"], torch.sigmoid(plain["base_logits"] + 1.5), atol=1e-5)
     assert torch.equal(raised["boxes"], plain["boxes"]) and torch.equal(raised["ellipses"], plain["ellipses"])
+
+
+def test_each_set_carries_its_share_of_the_total_row_weight_whatever_its_size():
+    w = set_row_weights([30, 10])
+    assert w.shape == (40,) and float(w.mean()) == pytest.approx(1.0)
+    assert float(w[:30].sum()) == pytest.approx(20.0) and float(w[30:].sum()) == pytest.approx(20.0)
+    w = set_row_weights([30, 10], [3.0, 1.0])
+    assert float(w[:30].sum()) == pytest.approx(30.0) and float(w[30:].sum()) == pytest.approx(10.0)
+    for bad in ([1.0], [1.0, 0.0], [1.0, -2.0]):
+        with pytest.raises(ValueError, match="2 positive numbers"):
+            set_row_weights([30, 10], bad)
 
 
 def test_set_weights_decide_between_two_sets_that_disagree():

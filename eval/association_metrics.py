@@ -18,17 +18,14 @@ from quadric_slam.iou import ellipse_iou_matrix
 
 def association_precision_recall(result, truth: Mapping[str, np.ndarray]) -> tuple[int, int, int]:
     """``(correct, placed, associable)`` detection counts of a ``LocalizationResult`` (module docstring)."""
-    tracks = [[truth[n][k] for n, k in o.detections] for o in result.objects]
+    tracks = [labels for _, labels in object_track_labels(result, truth)]
     # tracks the pipeline formed but did not report (too few views, failed or implausible fits) were still associated
     tracks += [[truth[n][k] for n, k in u.detections] for u in result.unlocalized
                if not u.reason.startswith("no consistent")]
     best: dict[int, int] = {}
     labelled = []
     for labels in tracks:
-        labels = np.array(labels)
-        real = labels[labels >= 0]
-        lab = int(np.bincount(real).argmax()) if len(real) else -1
-        n = int((labels == lab).sum()) if lab >= 0 else 0
+        lab, n = _majority(labels)
         labelled.append((lab, n, len(labels)))
         if lab >= 0:
             best[lab] = max(best.get(lab, 0), n)
@@ -44,6 +41,24 @@ def association_precision_recall(result, truth: Mapping[str, np.ndarray]) -> tup
             counts[int(k)] = counts.get(int(k), 0) + 1
     associable = sum(c for c in counts.values() if c >= 2)
     return correct, placed, associable
+
+
+def object_track_labels(result, truth: Mapping[str, np.ndarray]) -> list[tuple[int, list[int]]]:
+    """Per localized object of a ``LocalizationResult`` (``result.objects`` order): ``(object id, the GT index
+    of each of its detections)``, -1 for a detection that matches no GT object (``truth`` as
+    :func:`label_detections` gives it)."""
+    return [(int(o.id), [int(truth[v][k]) for v, k in o.detections]) for o in result.objects]
+
+
+def _majority(labels) -> tuple[int, int]:
+    """``(label, count)`` of the GT object most of a track's detection labels name (ties: the lowest index);
+    ``(-1, 0)`` when none names one."""
+    labels = np.asarray(labels, np.int64)
+    real = labels[labels >= 0]
+    if not len(real):
+        return -1, 0
+    lab = int(np.bincount(real).argmax())
+    return lab, int((labels == lab).sum())
 
 
 def label_detections(cameras: Mapping, ellipses: Mapping[str, np.ndarray], gt: Sequence[Ellipsoid],

@@ -59,7 +59,7 @@ ROOT = Path(__file__).resolve().parents[1]
 from detector.coco_format import read_ellipse_coco_set
 from detector.flip_tta import CLI_HELP as FLIP_TTA_HELP
 from detector.weights_io import config_path_for
-from eval.association_metrics import association_precision_recall, label_detections
+from eval.association_metrics import association_precision_recall, label_detections, object_track_labels
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.association import AssociationConfig
 from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images, score_fraction
@@ -179,6 +179,9 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
     truth = label_detections(cameras, {n: np.array([d.ellipse for d in ds]).reshape(-1, 5) for n, ds in dets.items()},
                              [r.ellipsoid for r in gt_records], listed)
     correct, placed, associable = association_precision_recall(result, truth)
+    gt_id_of = [r.id for r in gt_records]
+    track_gt = [[oid, [gt_id_of[k] if k >= 0 else -1 for k in labels]]
+                for oid, labels in object_track_labels(result, truth)]
     report = build_report([o.ellipsoid for o in result.objects], [o.id for o in result.objects],
                           [r.ellipsoid for r in gt_records], [r.id for r in gt_records], kinds)
     localizable = sorted(i for i, views in seen.items() if len(views) >= 2)
@@ -193,7 +196,45 @@ def evaluate_setting(setting: Path, source: str, use_sigma: bool, cache: Detecti
             "assoc_correct": correct, "assoc_placed": placed, "assoc_associable": associable,
             "gt_kinds_ratio": [[k, float(radii[r.id][1] / radii[r.id][2])] for r, k in zip(gt_records, kinds) if k],
             "object_detections": [[o.id, len(o.detections)] for o in result.objects],
+            "object_track_gt": track_gt,
             "report": report}
+
+
+#: What a matched object's detections are (:func:`track_kind`), in the order the tables list them.
+TRACK_KINDS = ("clean", "foreign", "unmatched")
+TRACK_KIND_HELP = {
+    "clean": "every detection matches the GT object the estimate is matched to",
+    "foreign": "at least one detection is of another GT object (an association error)",
+    "unmatched": "no detection of another object, but at least one matches no GT object (a false, or badly "
+                 "drawn, detection)"}
+
+
+def track_kind(gt_id: int, detection_gt_ids: list[int]) -> str:
+    """One of :data:`TRACK_KINDS` for an estimate matched to GT object ``gt_id`` whose detections match the GT
+    objects ``detection_gt_ids`` (-1: none; ellipse IoU >= 0.5 with the exact projection,
+    :func:`eval.association_metrics.label_detections`)."""
+    if any(g >= 0 and g != gt_id for g in detection_gt_ids):
+        return "foreign"
+    return "clean" if all(g == gt_id for g in detection_gt_ids) else "unmatched"
+
+
+def _by_track_kind(settings: list[dict], elongated_kinds: list[str]) -> dict:
+    """The matched objects' pooled errors per :func:`track_kind`, with each kind's share of the summed position
+    error and the long-axis error of its objects of ``elongated_kinds``; settings without ``object_track_gt``
+    (older files) give an empty dict."""
+    kinds: dict[str, list[dict]] = {k: [] for k in TRACK_KINDS}
+    for s in settings:
+        if "object_track_gt" not in s:
+            return {}
+        members = {int(i): g for i, g in s["object_track_gt"]}
+        for o in s["report"]["objects"]:
+            kinds[track_kind(int(o["gt_id"]), members.get(int(o["id"]), []))].append(o)
+    total = sum(o["position_error_cm"] for rows in kinds.values() for o in rows)
+    return {k: {**_means(rows), "position_error_share": (sum(o["position_error_cm"] for o in rows) / total
+                                                         if total > 0 else None),
+                "elongated_long_axis_error_deg": _means([o for o in rows if o["kind"] in elongated_kinds])[
+                    "long_axis_error_deg"]}
+            for k, rows in kinds.items()}
 
 
 def summarise(settings: list[dict]) -> dict:
@@ -229,6 +270,7 @@ def summarise(settings: list[dict]) -> dict:
     elong = [o for o in rows if o["kind"] in by_kind and by_kind[o["kind"]]["elongated"]]
     out["elongated_kinds"] = [k for k, v in by_kind.items() if v["elongated"]]
     out["elongated_mean"] = _means(elong)
+    out["by_track_kind"] = _by_track_kind(settings, out["elongated_kinds"])
     return out
 
 
@@ -262,6 +304,23 @@ def markdown(doc: dict) -> str:
               "scene set's annotations.json lists in >= 2 views (visible fraction >= 0.3, >= 10 visible px); "
               "found of those seen in all views: the same among the objects it lists in every view. "
               "False objects: estimates matched to no GT object.", ""]
+    if all(r["summary"].get("by_track_kind") for r in doc["rows"]):
+        lines += ["## Where the position error comes from: the matched objects by what their detections are", "",
+                  "| Method | " + " | ".join(f"{k}: n / position (cm) / size (%) / long axis, elongated (deg) / "
+                                           "share of the position error" for k in TRACK_KINDS) + " |",
+                  "|---|" + "---:|" * len(TRACK_KINDS)]
+        for r in doc["rows"]:
+            cells = []
+            for k in TRACK_KINDS:
+                t = r["summary"]["by_track_kind"][k]
+                share = t["position_error_share"]
+                share = None if share is None else 100 * share
+                cells.append(f"{t['n']} / {_f(t['position_error_cm'], '.2f')} / {_f(t['size_error_percent'])} / "
+                             f"{_f(t['elongated_long_axis_error_deg'])} / {_f(share, '.0f')} %")
+            lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+        lines += ["", "A detection is of a GT object when its ellipse IoU with that object's exact projection is "
+                  "at least 0.5 (one-to-one, greedy). " + "; ".join(f"{k}: {TRACK_KIND_HELP[k]}" for k in TRACK_KINDS)
+                  + ".", ""]
     for r in doc["rows"]:
         s = r["summary"]
         lines += [f"## {r['label']}: per kind", "",

@@ -4,7 +4,7 @@
 
     localize --views DIR --poses POSES.json [--detections DETS.json] [--weights FILE]
              [--gt GT.json] [--out DIR] [--rrd FILE] [--spawn | --serve]
-             [--refine-poses] [--min-views N] [--unexplained-misses N] [--no-sigma]
+             [--refine-poses] [--min-views N] [--unexplained-misses N] [--two-view-size-ratio R] [--no-sigma]
 
 Reads the scene folder (images + poses.json; without ``--detections`` the
 shipped Ellipse R-CNN weights, or ``--weights``, detect the objects), associates
@@ -59,6 +59,7 @@ from quadric_slam.scene_io import (
 )
 
 from .negative_evidence import MIN_UNEXPLAINED_MISSES
+from .size_consistency import MAX_TWO_VIEW_SIZE_RATIO
 from .seed_score import SEED_MIN_SCORE
 from .viewer import check_viewer, open_viewer
 
@@ -119,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop a two-view object that projects into N or more other views with no detection "
                         "covering its place (a detection of an object wholly behind it does not count; likely two "
                         f"false detections; default {MIN_UNEXPLAINED_MISSES}, 0: never; fusion/negative_evidence.py)")
+    p.add_argument("--two-view-size-ratio", type=float, default=MAX_TWO_VIEW_SIZE_RATIO, metavar="R",
+                   help="drop a two-view object whose mean radius exceeds R x the median of the objects seen in 3 or "
+                        "more views (likely detections of two different fruit; assumes fruit of one size per scene; "
+                        f"default {MAX_TWO_VIEW_SIZE_RATIO:g}, 0: never; fusion/size_consistency.py)")
     p.add_argument("--seed-min-score", type=score_fraction, default=SEED_MIN_SCORE, metavar="SCORE",
                    help="detections scoring below this are weak: they may join an object but never found one with "
                         f"another weak one (default {SEED_MIN_SCORE}, chosen on validation scenes for the shipped "
@@ -356,6 +361,9 @@ def run(args: argparse.Namespace) -> int:
     if args.unexplained_misses < 0:
         raise InputError("--unexplained-misses", None, None,
                          f"must be 0 (never drop) or more, got {args.unexplained_misses}")
+    if not (args.two_view_size_ratio == 0 or args.two_view_size_ratio >= 1):
+        raise InputError("--two-view-size-ratio", None, None,
+                         f"must be 0 (never drop) or at least 1, got {args.two_view_size_ratio:g}")
 
     # 1. validate every input before writing anything
     cameras = load_poses(args.poses, views_dir)
@@ -411,6 +419,7 @@ def _fuse_and_write(args: argparse.Namespace, cameras, images, detections, gt_re
                                    refine_poses=args.refine_poses, shape_prior=args.shape_prior,
                                    shape_prior_mode=args.shape_prior_mode,
                                    min_unexplained_misses=args.unexplained_misses or None,
+                                   max_two_view_size_ratio=args.two_view_size_ratio or None,
                                    association=AssociationConfig(seed_min_score=args.seed_min_score),
                                    progress=progress)
 

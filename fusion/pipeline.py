@@ -29,6 +29,9 @@
    ``min_unexplained_misses`` (default 2) other views with no detection covering its place there is
    listed as unlocalized (two false detections that happen to fit). A detection of another object
    (one that passed the steps above) lying wholly behind it in that view does not cover it.
+6. size consistency (:mod:`fusion.size_consistency`): a two-view object whose mean radius exceeds
+   ``max_two_view_size_ratio`` (default 1.15) x the median of the objects fused from three or more
+   detections is listed as unlocalized (detections of two different fruit that happen to fit).
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.
@@ -51,6 +54,7 @@ from quadric_slam.scene_io import Detection
 from .association import AssociationConfig, associate, weak_detections
 from .initialization import CameraStack, initialize_ellipsoid
 from .negative_evidence import MIN_UNEXPLAINED_MISSES, unexplained_misses
+from .size_consistency import MAX_TWO_VIEW_SIZE_RATIO, oversized_two_view_objects
 from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, parse_shape_prior, shape_prior_arg  # noqa: F401
 
 REFINE_BATCH_OBJECTS = 32  # objects per GTSAM graph when the camera poses are fixed
@@ -110,6 +114,7 @@ def localize_detections(
     shape_prior: ShapePrior | None = DEFAULT_SHAPE_PRIOR,
     shape_prior_mode: str = "auto",
     min_unexplained_misses: int | None = MIN_UNEXPLAINED_MISSES,
+    max_two_view_size_ratio: float | None = MAX_TWO_VIEW_SIZE_RATIO,
     progress: bool = False,
 ) -> LocalizationResult:
     """Locate the objects seen in ``detections`` (image name -> detections) by ``cameras`` (image name -> Camera).
@@ -127,6 +132,9 @@ def localize_detections(
     ``shape_prior`` / ``shape_prior_mode``: see the module docstring (step 4).
     ``min_unexplained_misses``: a two-view object that projects, uncovered by any detection, into this
     many other views is listed as unlocalized (:mod:`fusion.negative_evidence`; None: never).
+    ``max_two_view_size_ratio``: a two-view object whose mean radius exceeds this many times the median of
+    the objects from three or more detections is listed as unlocalized (:mod:`fusion.size_consistency`;
+    None: never).
     """
     if min_views < 2:
         raise ValueError(f"min_views must be at least 2, got {min_views}")
@@ -246,6 +254,17 @@ def localize_detections(
                              "(detections of different objects, or false detections, that happen to fit)")
         else:
             rejection.append(None)
+    accepted = [k for k, why in enumerate(rejection) if why is None]
+    oversized, reference = (np.zeros(len(accepted), bool), None) if max_two_view_size_ratio is None else \
+        oversized_two_view_objects([refined_e[k] for k in accepted], [len(assoc.tracks[kept[k]]) for k in accepted],
+                                   [refined_rms[k] / _mean_apparent_radius(ellipses, assoc.tracks[kept[k]])
+                                    for k in accepted], max_two_view_size_ratio)
+    for k, flag in zip(accepted, oversized):
+        if flag:
+            rejection[k] = (f"seen in 2 views, but its mean radius ({100 * np.mean(refined_e[k].radii):.2f} cm) is "
+                            f"more than {max_two_view_size_ratio:g} x the median of the objects seen in 3 or more "
+                            f"({100 * reference:.2f} cm) and it does not fit its two detections exactly: likely "
+                            "detections of two different objects that happen to fit")
     near_depths = None
     if min_unexplained_misses is not None:
         near_depths = _near_depths(stack, [len(e) for e in ellipses], [assoc.tracks[ti] for ti in kept],
@@ -273,6 +292,12 @@ def localize_detections(
     if n_un:
         result.warnings.append(f"{n_un} of {result.n_detections} detections could not be localized (see 'unlocalized')")
     return result
+
+
+def _mean_apparent_radius(ellipses: list[np.ndarray], track: dict[int, int]) -> float:
+    """The mean ``sqrt(a b)`` (pixels) of a track's detections ``ellipses[view][index]``."""
+    e = np.stack([ellipses[v][d] for v, d in track.items()])
+    return float(np.mean(np.sqrt(e[:, 2] * e[:, 3])))
 
 
 def _near_depths(stack: CameraStack, n_detections: list[int], tracks: list[dict[int, int]],

@@ -122,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"false detections; default {MIN_UNEXPLAINED_MISSES}, 0: never; fusion/negative_evidence.py)")
     p.add_argument("--two-view-size-ratio", type=float, default=MAX_TWO_VIEW_SIZE_RATIO, metavar="R",
                    help="drop a two-view object whose mean radius exceeds R x the median of the objects seen in 3 or "
-                        "more views (likely detections of two different fruit; assumes fruit of one size per scene; "
+                        "more views and that does not fit its two detections exactly (likely detections of two "
+                        "different fruit; assumes fruit of one size per scene; "
                         f"default {MAX_TWO_VIEW_SIZE_RATIO:g}, 0: never; fusion/size_consistency.py)")
     p.add_argument("--seed-min-score", type=score_fraction, default=SEED_MIN_SCORE, metavar="SCORE",
                    help="detections scoring below this are weak: they may join an object but never found one with "

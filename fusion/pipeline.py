@@ -31,7 +31,8 @@
    (one that passed the steps above) lying wholly behind it in that view does not cover it.
 6. size consistency (:mod:`fusion.size_consistency`): a two-view object whose mean radius exceeds
    ``max_two_view_size_ratio`` (default 1.15) x the median of the objects fused from three or more
-   detections is listed as unlocalized (detections of two different fruit that happen to fit).
+   detections, and which does not fit its two detections exactly, is listed as unlocalized
+   (detections of two different fruit that happen to fit).
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.
@@ -138,6 +139,8 @@ def localize_detections(
     """
     if min_views < 2:
         raise ValueError(f"min_views must be at least 2, got {min_views}")
+    if max_two_view_size_ratio is not None and not max_two_view_size_ratio >= 1:
+        raise ValueError(f"max_two_view_size_ratio must be at least 1 (or None), got {max_two_view_size_ratio}")
     if shape_prior_mode not in SHAPE_PRIOR_MODES:
         raise ValueError(f"shape_prior_mode must be one of {SHAPE_PRIOR_MODES}, got {shape_prior_mode!r}")
     for name in detections:
@@ -254,17 +257,20 @@ def localize_detections(
                              "(detections of different objects, or false detections, that happen to fit)")
         else:
             rejection.append(None)
-    accepted = [k for k, why in enumerate(rejection) if why is None]
-    oversized, reference = (np.zeros(len(accepted), bool), None) if max_two_view_size_ratio is None else \
-        oversized_two_view_objects([refined_e[k] for k in accepted], [len(assoc.tracks[kept[k]]) for k in accepted],
-                                   [refined_rms[k] / _mean_apparent_radius(ellipses, assoc.tracks[kept[k]])
-                                    for k in accepted], max_two_view_size_ratio)
-    for k, flag in zip(accepted, oversized):
-        if flag:
-            rejection[k] = (f"seen in 2 views, but its mean radius ({100 * np.mean(refined_e[k].radii):.2f} cm) is "
-                            f"more than {max_two_view_size_ratio:g} x the median of the objects seen in 3 or more "
-                            f"({100 * reference:.2f} cm) and it does not fit its two detections exactly: likely "
-                            "detections of two different objects that happen to fit")
+    if max_two_view_size_ratio is not None:
+        accepted = [k for k, why in enumerate(rejection) if why is None]
+        tracks_k = [assoc.tracks[kept[k]] for k in accepted]
+        oversized, reference = oversized_two_view_objects(
+            [refined_e[k] for k in accepted], [len(t) for t in tracks_k],
+            [refined_rms[k] / _mean_apparent_radius(ellipses, t) for k, t in zip(accepted, tracks_k)],
+            max_two_view_size_ratio)
+        for k, flag in zip(accepted, oversized):
+            if flag:
+                ratio = np.mean(refined_e[k].radii) / reference
+                rejection[k] = (f"seen in 2 views, but {ratio:.2f} x the size of the objects seen in 3 or more (their "
+                                f"median mean radius; the limit is {max_two_view_size_ratio:g}), and it does not fit "
+                                "its two detections exactly: likely detections of two different objects that happen "
+                                "to fit")
     near_depths = None
     if min_unexplained_misses is not None:
         near_depths = _near_depths(stack, [len(e) for e in ellipses], [assoc.tracks[ti] for ti in kept],

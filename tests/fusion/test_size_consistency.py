@@ -66,8 +66,8 @@ def test_the_pipeline_drops_a_large_two_view_object_that_does_not_fit_and_says_w
     assert len([o for o in res.objects if len(o.views) == 3]) == 5
     assert not _two_view_objects(res)
     reasons = [u.reason for u in res.unlocalized if len(u.detections) == 2]
-    assert len(reasons) == 1 and f"more than {MAX_TWO_VIEW_SIZE_RATIO:g} x the median" in reasons[0]
-    assert reasons[0].startswith("seen in 2 views, but its mean radius")
+    assert len(reasons) == 1 and f"the limit is {MAX_TWO_VIEW_SIZE_RATIO:g}" in reasons[0]
+    assert reasons[0].startswith("seen in 2 views, but ") and "x the size of the objects seen in 3" in reasons[0]
     # off: the same detections give the large object, near where it was placed
     kept = _two_view_objects(localize_detections(scene.cameras, dets, max_two_view_size_ratio=None))
     assert len(kept) == 1
@@ -103,3 +103,9 @@ def test_localize_flag_turns_the_check_off_and_refuses_a_ratio_under_one(tmp_pat
     assert main([*base, "--out", str(tmp_path / "bad"), "--two-view-size-ratio", "0.5"]) == 2
     assert "--two-view-size-ratio" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_ratio_under_one_is_refused():
+    scene, dets, _ = _scene_with_a_large_two_view_pair(misfit_px=6.0)
+    with pytest.raises(ValueError, match="max_two_view_size_ratio"):
+        localize_detections(scene.cameras, dets, max_two_view_size_ratio=0.9)

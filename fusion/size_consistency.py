@@ -17,13 +17,15 @@ fused ones were not (-0.02 to -0.03).
 detections, when there are at least ``MIN_REFERENCE_OBJECTS`` of those (otherwise nothing is
 flagged: no reference), and whose two ellipses the refined ellipsoid does not fit exactly (its
 reprojection RMS above ``MIN_MISFIT_REL`` x the detections' mean radius ``sqrt(a b)``): a larger
-fruit seen cleanly in two views fits them to the pixel and is kept; a pair of detections of two
-different fruit never quite does. How the values were chosen: ``results/val3d/two_view_size_check.md``.
+fruit seen with exact ellipses in two views fits them to the pixel and is kept, a pair of ellipses of
+two different fruit never quite does. With a detector's noise nearly every two-view object misses
+by more than that, so there the size decides. How the values were chosen:
+``results/val3d/two_view_size_check.md``.
 
 It assumes the objects of one scene are of a similar size (one crop, one cultivar). Where they are
 not (a melon among cherries), turn it off (``localize --two-view-size-ratio 0``).
 
-Units: metres.
+Units: those of the scene (metres, or a scale-free reconstruction's own): only ratios are compared.
 """
 from __future__ import annotations
 

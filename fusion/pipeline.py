@@ -32,7 +32,8 @@
 6. size consistency (:mod:`fusion.size_consistency`): a two-view object whose mean radius exceeds
    ``max_two_view_size_ratio`` (default 1.15) x the median of the objects fused from three or more
    detections, and which does not fit its two detections exactly, is listed as unlocalized
-   (detections of two different fruit that happen to fit).
+   (detections of two different fruit that happen to fit; objects of known ``object_id`` are not
+   doubted, and do not count in the median).
 
 Nothing here reads or writes files; :mod:`fusion.localize` is the command
 around it. Units: metres, pixels, radians.
@@ -258,7 +259,8 @@ def localize_detections(
         else:
             rejection.append(None)
     if max_two_view_size_ratio is not None:
-        accepted = [k for k, why in enumerate(rejection) if why is None]
+        # a known association (object_id) is the caller's: only the geometric association's pairs are doubted
+        accepted = [k for k, why in enumerate(rejection) if why is None and assoc.track_ids[kept[k]] is None]
         tracks_k = [assoc.tracks[kept[k]] for k in accepted]
         oversized, reference = oversized_two_view_objects(
             [refined_e[k] for k in accepted], [len(t) for t in tracks_k],

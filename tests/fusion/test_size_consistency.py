@@ -2,6 +2,7 @@
 not fitting its two detections exactly, is doubted (fusion/size_consistency.py, step 6 of the pipeline)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -109,3 +110,14 @@ def test_a_ratio_under_one_is_refused():
     scene, dets, _ = _scene_with_a_large_two_view_pair(misfit_px=6.0)
     with pytest.raises(ValueError, match="max_two_view_size_ratio"):
         localize_detections(scene.cameras, dets, max_two_view_size_ratio=0.9)
+
+
+def test_a_known_association_is_not_doubted():
+    """With object ids on every detection the tracks are the caller's: the large pair stays an object."""
+    scene, dets, _ = _scene_with_a_large_two_view_pair(misfit_px=6.0)
+    known = {}
+    for n, ds in dets.items():
+        ids = list(scene.truth[n]) + [99]  # the cluster's own GT indices, then the large pair's id
+        known[n] = [dataclasses.replace(d, object_id=int(i)) for d, i in zip(ds, ids)]
+    res = localize_detections(scene.cameras, known)
+    assert [o.id for o in _two_view_objects(res)] == [99]

@@ -95,11 +95,15 @@ def fruit_csv(rows: list[dict], with_gt: bool) -> str:
     return buf.getvalue()
 
 
+def _detections_gave(n: int) -> str:
+    return f"{n} detection{'' if n == 1 else 's'} gave"
+
+
 def summary_markdown(rows: list[dict], n_unlocalized: int, units_note: str = "") -> str:
     """The summary paragraph and the per-fruit table of ``report.md``."""
     lines = ["# Fruit found", ""]
     if not rows:
-        lines += [f"No fruit was localized ({n_unlocalized} detections gave no object; see `ellipsoids.json` "
+        lines += [f"No fruit was localized ({_detections_gave(n_unlocalized)} no object; see `ellipsoids.json` "
                   "`unlocalized` for why).", ""]
         return "\n".join(lines)
     d = np.array([np.mean([r[f"diameter{i}_mm"] for i in range(3)]) for r in rows])
@@ -114,7 +118,7 @@ def summary_markdown(rows: list[dict], n_unlocalized: int, units_note: str = "")
         para += (f" Position 1-sigma: median {np.median(sig):.1f} mm; the least certain is fruit {worst['id']} "
                  f"({worst['sigma_position_mm']:.1f} mm, {worst['views']} views).")
     if n_unlocalized:
-        para += f" {n_unlocalized} detections gave no object (`ellipsoids.json`, `unlocalized`)."
+        para += f" {_detections_gave(n_unlocalized)} no object (`ellipsoids.json`, `unlocalized`)."
     if units_note:
         para += " " + units_note
     lines += [para, "", "![fruit sizes](fruit_sizes.png)", "",

@@ -54,7 +54,9 @@ def test_summary_names_the_least_certain_fruit_and_handles_none():
     assert np.isclose(rows[1]["sigma_position_mm"], 10.0)
     assert "least certain is fruit 1" in summary_markdown(rows, 0)
     assert rows[0]["mean_score"] is None and fruit_csv(rows, False).splitlines()[1].split(",")[11] == ""
-    assert "No fruit was localized" in summary_markdown([], 3)
+    assert "No fruit was localized (3 detections gave no object" in summary_markdown([], 3)
+    assert " 1 detection gave no object " in summary_markdown(rows, 1)
+    assert "gave no object" not in summary_markdown(rows, 0)
 
 
 def test_score_thresh_drops_low_scores_from_given_detections(scene_dir, tmp_path):  # noqa: F811

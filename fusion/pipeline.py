@@ -53,10 +53,10 @@ from quadric_slam.errors import GeometryError
 from quadric_slam.graph import EllipseObservation, ShapePrior, refine_ellipsoids
 from quadric_slam.scene_io import Detection
 
-from .association import AssociationConfig, associate, weak_detections
+from .association import AssociationConfig, associate, ellipse_mean_radius, weak_detections
 from .initialization import CameraStack, initialize_ellipsoid
 from .negative_evidence import MIN_UNEXPLAINED_MISSES, unexplained_misses
-from .size_consistency import MAX_TWO_VIEW_SIZE_RATIO, oversized_two_view_objects
+from .size_consistency import MAX_TWO_VIEW_SIZE_RATIO, mean_radius, oversized_two_view_objects
 from .shape_prior_option import DEFAULT_SHAPE_PRIOR, SHAPE_PRIOR_MODES, parse_shape_prior, shape_prior_arg  # noqa: F401
 
 REFINE_BATCH_OBJECTS = 32  # objects per GTSAM graph when the camera poses are fixed
@@ -268,7 +268,7 @@ def localize_detections(
             max_two_view_size_ratio)
         for k, flag in zip(accepted, oversized):
             if flag:
-                ratio = np.mean(refined_e[k].radii) / reference
+                ratio = mean_radius(refined_e[k]) / reference
                 rejection[k] = (f"seen in 2 views, but {ratio:.2f} x the size of the objects seen in 3 or more (their "
                                 f"median mean radius; the limit is {max_two_view_size_ratio:g}), and it does not fit "
                                 "its two detections exactly: likely detections of two different objects that happen "
@@ -304,8 +304,7 @@ def localize_detections(
 
 def _mean_apparent_radius(ellipses: list[np.ndarray], track: dict[int, int]) -> float:
     """The mean ``sqrt(a b)`` (pixels) of a track's detections ``ellipses[view][index]``."""
-    e = np.stack([ellipses[v][d] for v, d in track.items()])
-    return float(np.mean(np.sqrt(e[:, 2] * e[:, 3])))
+    return float(np.mean(ellipse_mean_radius(np.stack([ellipses[v][d] for v, d in track.items()]))))
 
 
 def _near_depths(stack: CameraStack, n_detections: list[int], tracks: list[dict[int, int]],

@@ -44,7 +44,7 @@ MIN_MISFIT_REL = 0.02
 
 
 def mean_radius(ellipsoid: Ellipsoid) -> float:
-    """The mean of the three semi-axes, metres."""
+    """The mean of the three semi-axes, in the scene's units."""
     return float(np.mean(ellipsoid.radii))
 
 
@@ -54,8 +54,8 @@ def oversized_two_view_objects(ellipsoids: Sequence[Ellipsoid], n_detections: Se
                                min_misfit_rel: float = MIN_MISFIT_REL) -> tuple[np.ndarray, float | None]:
     """``(flags, reference)``: per object, True for a two-detection object whose mean radius exceeds
     ``max_ratio`` x ``reference`` and whose ``misfit_rel`` (reprojection RMS / the detections' mean radius
-    ``sqrt(a b)``, both pixels) exceeds ``min_misfit_rel``; ``reference`` is the median mean radius (metres)
-    of the objects with >= 3 detections (None, and no flag, when there are fewer than ``min_reference``)."""
+    ``sqrt(a b)``, both pixels) exceeds ``min_misfit_rel``; ``reference`` is the median mean radius (the scene's
+    units) of the objects with >= 3 detections (None, and no flag, when there are fewer than ``min_reference``)."""
     radii = np.array([mean_radius(e) for e in ellipsoids], float)
     counts = np.asarray(n_detections, np.int64)
     well_seen = radii[counts >= 3]

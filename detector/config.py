@@ -135,6 +135,10 @@ class ModelConfig:
     # region features and the ellipse in its square Q, moving its centre and scaling its axes); fitted
     # on the frozen detector by scripts/fit_rescorer.py --head refiner (detector.ellipse_refinement)
     ellipse_refiner_head: bool = False
+    # beyond the paper: a third stage that refines the final ellipses from crops of the input image's
+    # own pixels, on images detected at a working scale <= 0.6 (detector.pixel_refinement); fitted on
+    # the frozen detector by scripts/fit_pixel_refiner.py; run by detector.inference.EllipseDetector
+    pixel_refiner_head: bool = False
     # inference
     # score = sigmoid(z - score_logit_shift), z the classifier's object-vs-background logit margin:
     # a calibration fitted after training (eval.score_calibration) so that 0.5 is the F1-best

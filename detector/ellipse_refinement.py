@@ -102,17 +102,30 @@ def select_refinement_targets(pred_ellipses: np.ndarray, squares: np.ndarray,
     are NaN)."""
     d = len(pred_ellipses)
     out, radii = np.full((d, 5), np.nan), np.full(d, np.nan)
-    known = np.isfinite(gt_ellipses).all(axis=1) if len(gt_ellipses) else np.zeros(0, bool)
-    if d == 0 or not known.any():
-        return out, radii
-    gt = gt_ellipses[known]
-    iou = box_iou_matrix(ellipse_bbox(pred_ellipses), ellipse_bbox(gt))
-    best = iou.argmax(axis=1)
-    ok = iou[np.arange(d), best] >= MIN_SAMPLE_IOU
+    best = best_gt_ellipse(pred_ellipses, gt_ellipses)
+    ok = best >= 0
     if ok.any():
-        out[ok] = refinement_targets(pred_ellipses[ok], squares[ok], gt[best[ok]])
-        radii[ok] = np.sqrt(gt[best[ok], 2] * gt[best[ok], 3]) / squares[ok, 2]
+        gt = np.asarray(gt_ellipses, float)[best[ok]]
+        out[ok] = refinement_targets(pred_ellipses[ok], squares[ok], gt)
+        radii[ok] = np.sqrt(gt[:, 2] * gt[:, 3]) / squares[ok, 2]
     return out, radii
+
+
+def best_gt_ellipse(pred_ellipses: np.ndarray, gt_ellipses: np.ndarray, min_iou: float = MIN_SAMPLE_IOU) -> np.ndarray:
+    """``(D,)`` int: for each predicted ellipse the row of ``gt_ellipses`` whose box it overlaps most
+    (IoU of the ellipses' boxes), or -1 where that IoU is under ``min_iou`` or no GT row has an
+    ellipse (box-only rows are NaN)."""
+    d = len(pred_ellipses)
+    out = np.full(d, -1, int)
+    gt = np.asarray(gt_ellipses, float).reshape(-1, 5)
+    known = np.flatnonzero(np.isfinite(gt).all(axis=1))
+    if d == 0 or not len(known):
+        return out
+    iou = box_iou_matrix(ellipse_bbox(np.asarray(pred_ellipses, float)), ellipse_bbox(gt[known]))
+    best = iou.argmax(axis=1)
+    ok = iou[np.arange(d), best] >= min_iou
+    out[ok] = known[best[ok]]
+    return out
 
 
 def code_ellipses(codes: Tensor) -> Tensor:

@@ -227,3 +227,37 @@ class EllipseRefinerHead(nn.Module):
 
     def forward(self, x: Tensor, code: Tensor) -> Tensor:
         return self.corrections(self.joint(torch.cat([self.net(x), code.to(x.dtype)], dim=1)))
+
+
+def strided_conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+class PixelRefinerHead(nn.Module):
+    """Refinement of the final ellipses from the input image's pixels (beyond the paper;
+    :mod:`detector.pixel_refinement`).
+
+    Input: an RGB crop of the input image around each detection (``(N, 3, 96, 96)`` in [0, 1],
+    :func:`detector.pixel_refinement.extract_crops`) and the detection's own shape (``(N, 4)``,
+    :func:`detector.pixel_refinement.crop_code`). Six conv layers (four of stride 2: 96 -> 6 px) and an
+    MLP over the crop, joined by the code, give six corrections (the centre shift, the log factors of
+    the two semi-axes and the shift of the doubled-angle vector, in the units of
+    ``pixel_refinement.CORRECTION_SCALES``). The output layer starts at zero, so an unfitted head
+    leaves every ellipse as it was.
+    """
+
+    def __init__(self, width: int = 32, hidden: int = 128, crop_px: int = 96, code_dim: int = 4):
+        super().__init__()
+        w = width
+        self.net = nn.Sequential(strided_conv_bn_relu(3, w // 2), strided_conv_bn_relu(w // 2, w), conv_bn_relu(w, w),
+                                 strided_conv_bn_relu(w, 2 * w), conv_bn_relu(2 * w, 2 * w),
+                                 strided_conv_bn_relu(2 * w, 2 * w), nn.Flatten(1),
+                                 linear_bn_relu(2 * w * (crop_px // 16) ** 2, hidden))
+        self.joint = linear_bn_relu(hidden + code_dim, hidden)
+        self.corrections = nn.Linear(hidden, 6)
+        nn.init.zeros_(self.corrections.weight)
+        nn.init.zeros_(self.corrections.bias)
+
+    def forward(self, crops: Tensor, code: Tensor) -> Tensor:
+        return self.corrections(self.joint(torch.cat([self.net(crops), code.to(crops.dtype)], dim=1)))

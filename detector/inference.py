@@ -33,6 +33,7 @@ from .augment import compose_affine, invert_affine, output_size, resize_affine, 
 from .dataset import image_to_tensor
 from .flip_tta import fuse_flip_pair, mirror_detections
 from .inference_speed import prepare_for_inference
+from .pixel_refinement import applies_at, refine_with_pixels
 from .scale_choice import Probe, choose_working_scale, probe_scales, probe_settles
 from .tiling import cut_by_inner_edge, merge_detections, tile_grid
 from .weights_io import build_model_from_weights
@@ -143,6 +144,7 @@ class EllipseDetector:
             raw = self._predict_native(images, batch_size, scale)
         if flip:
             raw = self._fuse_mirrored(images, raw, batch_size)
+        raw = [(self._refine_from_pixels(im, d, s), s) for im, (d, s) in zip(images, raw)]
         out = []
         for d, s in raw:
             keep = np.ones(len(d["scores"]), bool) if score_thresh is None else d["scores"] >= score_thresh
@@ -151,6 +153,14 @@ class EllipseDetector:
             res["scale"] = s
             out.append(res)
         return out
+
+    def _refine_from_pixels(self, image: np.ndarray, d: dict, scale: float) -> dict:
+        """``d`` with its ellipses refined from ``image``'s own pixels (:mod:`detector.pixel_refinement`)
+        where the model has a pixel refiner and ``scale`` is one it runs at; else ``d`` itself."""
+        head = getattr(self.model, "pixel_refiner", None)
+        if head is None or not applies_at(float(scale)) or not len(d["ellipses"]):
+            return d
+        return {**d, "ellipses": refine_with_pixels(head, image, d["ellipses"])}
 
     def _fuse_mirrored(self, images: list[np.ndarray], raw: list[tuple[dict, float]],
                        batch_size: int) -> list[tuple[dict, float]]:

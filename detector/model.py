@@ -32,7 +32,7 @@ from .config import ModelConfig
 from .ellipse_coder import EllipseCoder, boxes_to_squares
 from .ellipse_refinement import ellipse_code, refine_ellipses
 from .ellipse_roi import FixedScaleRoIAlign, SquareRoIAlign, visible_ellipse_targets
-from .heads import EllipseHead, EllipseRefinerHead, RefinementBoxHead, RescoringHead
+from .heads import EllipseHead, EllipseRefinerHead, PixelRefinerHead, RefinementBoxHead, RescoringHead
 from .losses import (angle_vector_loss, ellipse_offset_residuals, ellipse_regression_loss, laplace_nll_loss,
                      occlusion_loss)
 from .targets import check_targets
@@ -296,7 +296,7 @@ class EllipseRCNN(nn.Module):
 
     def __init__(self, config: ModelConfig | None = None, *, transform: InputTransform | None = None,
                  backbone: BackboneWithFPN | None = None, rpn: RegionProposalNetwork | None = None,
-                 roi_heads: EllipseRoIHeads | None = None):
+                 roi_heads: EllipseRoIHeads | None = None, pixel_refiner: PixelRefinerHead | None = None):
         """Either ``EllipseRCNN(config)`` (the parts :meth:`parts_from_config` builds) or the explicit
         parts (Detectron2's ``@configurable`` in both forms). ``config`` is kept only as the record
         of what was built (weights files store it); ``forward`` never reads it."""
@@ -313,6 +313,10 @@ class EllipseRCNN(nn.Module):
         self.backbone = parts["backbone"]
         self.rpn = parts["rpn"]
         self.roi_heads = parts["roi_heads"]
+        # beyond the paper: the refinement from the input image's pixels (detector.pixel_refinement); it
+        # needs the input image at its own resolution, so forward never runs it: EllipseDetector does
+        self.pixel_refiner = pixel_refiner if pixel_refiner is not None else (
+            PixelRefinerHead() if config is not None and getattr(config, "pixel_refiner_head", False) else None)
 
     @staticmethod
     def parts_from_config(config: ModelConfig) -> dict[str, nn.Module]:

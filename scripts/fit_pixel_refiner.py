@@ -4,7 +4,9 @@
         --train-set data/pix512/train/annotations.json --train-set data/pixdr512/train/annotations.json \
         --val-set data/pix512/val/annotations.json --cache-dir runs/pixref/cache --out runs/pixref/fruit.safetensors
 
-Each training image is run through the frozen detector as ``EllipseDetector.predict`` runs it (the
+Each training image (enlarged F times first for a set given as ``ANNOTATIONS@F``: real photos of small
+fruit then reach the reduced working scales where the head runs) is run through the frozen detector as
+``EllipseDetector.predict`` runs it (the
 automatic scale, the model's second-stage heads, no pixel refiner). Each final detection whose
 ellipse's box overlaps a GT ellipse's box at IoU >= 0.4 is a sample, with that GT as its target; box-only
 GT (Pear640) gives none. A fresh :class:`detector.heads.PixelRefinerHead` is fitted on the samples
@@ -27,11 +29,13 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from detector.augment import resize_affine, transform_known_ellipses  # noqa: E402
 from detector.dataset import read_ellipse_coco  # noqa: E402
 from detector.ellipse_refinement import best_gt_ellipse  # noqa: E402
 from detector.heads import PixelRefinerHead  # noqa: E402
@@ -52,38 +56,68 @@ CACHE_VERSION = 1
 ELONGATED_RATIO = 1.15
 
 
-def collect(det: EllipseDetector, annotations: str, max_images: int | None) -> tuple[list[str], dict]:
-    """Run ``det`` on each image of ``annotations``; the image paths and the sample arrays."""
+def parse_set(text: str) -> tuple[str, float]:
+    """``--train-set ANNOTATIONS[@FACTOR]``: the path and the factor its images are enlarged by (default 1)."""
+    path, sep, factor = text.rpartition("@")
+    if not sep:
+        return text, 1.0
+    try:
+        f = float(factor)
+    except ValueError:
+        return text, 1.0
+    if not 1.0 <= f <= 8.0:
+        raise InputError(text, None, None, f"the enlargement after '@' must be in [1, 8], got {factor!r}")
+    return path, f
+
+
+def load_image(path: str | Path, factor: float) -> np.ndarray:
+    """The RGB image, enlarged by ``factor`` (bicubic) when it is over 1."""
+    image = read_image_rgb(path)
+    if factor == 1.0:
+        return image
+    h, w = image.shape[:2]
+    return cv2.resize(image, (int(round(w * factor)), int(round(h * factor))), interpolation=cv2.INTER_CUBIC)
+
+
+def collect(det: EllipseDetector, annotations: str, factor: float, max_images: int | None) -> tuple[list[str], dict]:
+    """Run ``det`` on each image of ``annotations`` (enlarged by ``factor``); the image paths and the
+    sample arrays (in the enlarged images' pixels)."""
     records = read_ellipse_coco(annotations, require_ellipse=False)[:max_images]
     paths, idx, ell, gt, scales = [], [], [], [], []
     for rec in records:
-        image = read_image_rgb(rec.path)
+        image = load_image(rec.path, factor)
+        gt_ellipses = rec.ellipses
+        if factor != 1.0:
+            gt_ellipses = transform_known_ellipses(rec.ellipses, resize_affine(rec.width, rec.height, image.shape[1],
+                                                                               image.shape[0]))
         out = det.predict([image])[0]
-        best = best_gt_ellipse(out["ellipses"], rec.ellipses)
+        best = best_gt_ellipse(out["ellipses"], gt_ellipses)
         ok = best >= 0
         if not ok.any():
             continue
         idx.append(np.full(int(ok.sum()), len(paths)))
         paths.append(str(rec.path))
         ell.append(out["ellipses"][ok])
-        gt.append(rec.ellipses[best[ok]])
+        gt.append(gt_ellipses[best[ok]])
         scales.append(np.full(int(ok.sum()), float(out["scale"])))
     cat = (lambda xs, k: np.concatenate(xs) if xs else np.zeros((0, k)))
     return paths, {"image_index": cat(idx, 0).astype(int).reshape(-1), "ellipses": cat(ell, 5),
                    "gt": cat(gt, 5), "scales": cat(scales, 0).reshape(-1)}
 
 
-def samples_for(det: EllipseDetector, annotations: str, max_images: int | None, cache: Path | None,
+def samples_for(det: EllipseDetector, spec: str, max_images: int | None, cache: Path | None,
                 weights_sha: str) -> PixelRefinerSamples:
-    key = hashlib.sha256(f"{CACHE_VERSION}|{weights_sha}|{Path(annotations).resolve()}|"
-                         f"{file_sha256(annotations)}|{max_images}".encode()).hexdigest()[:16]
+    """The samples of ``spec`` (``ANNOTATIONS[@FACTOR]``), from ``cache`` when it has them."""
+    annotations, factor = parse_set(spec)
+    text = f"{CACHE_VERSION}|{weights_sha}|{Path(annotations).resolve()}|{file_sha256(annotations)}|{max_images}"
+    key = hashlib.sha256((text + (f"|{factor}" if factor != 1.0 else "")).encode()).hexdigest()[:16]
     file = cache / f"pixref_{Path(annotations).parent.name}_{key}.npz" if cache else None
     if file is not None and file.exists():
         z = np.load(file)
         paths = json.loads(str(z["paths"]))
         arrays = {k: z[k] for k in ("image_index", "ellipses", "gt", "scales")}
     else:
-        paths, arrays = collect(det, annotations, max_images)
+        paths, arrays = collect(det, annotations, factor, max_images)
         if file is not None:
             cache.mkdir(parents=True, exist_ok=True)
             tmp = file.with_suffix(".tmp.npz")
@@ -93,7 +127,7 @@ def samples_for(det: EllipseDetector, annotations: str, max_images: int | None, 
     pyramids = []
     for k, p in enumerate(paths):
         f = CROP_PX / frames[arrays["image_index"] == k, 2]
-        pyramids.append(image_pyramid(read_image_rgb(p), 0.7 * float(f.min())))  # room for the jitter
+        pyramids.append(image_pyramid(load_image(p, factor), 0.7 * float(f.min())))  # room for the jitter
     return PixelRefinerSamples(pyramids, **arrays)
 
 
@@ -109,9 +143,11 @@ def summary(before: np.ndarray, after: np.ndarray, gt: np.ndarray) -> str:
     for name, e in (("before", before), ("after", after)):
         c = np.median(np.linalg.norm(e[:, :2] - gt[:, :2], axis=1) / r)
         iou = np.mean(paired_box_iou(ellipse_bbox(e), gt_box))
-        ang = angle_error_deg(e[elong], gt[elong])
-        parts.append(f"{name}: centre {c:.3f} r, box IoU {iou:.3f}, angle of {int(elong.sum())} elongated: "
-                     f"mean {ang.mean():.1f} median {np.median(ang):.1f} deg")
+        text = f"{name}: centre {c:.3f} r, box IoU {iou:.3f}"
+        if elong.any():
+            ang = angle_error_deg(e[elong], gt[elong])
+            text += f", angle of {int(elong.sum())} elongated: mean {ang.mean():.1f} median {np.median(ang):.1f} deg"
+        parts.append(text)
     return "; ".join(parts)
 
 
@@ -178,8 +214,11 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--weights", required=True, help="a native-scale Ellipse R-CNN weights file")
-    p.add_argument("--train-set", action="append", required=True, help="COCO+ellipse annotations (repeatable)")
-    p.add_argument("--val-set", action="append", default=None, help="validation annotations to report on")
+    p.add_argument("--train-set", action="append", required=True,
+                   help="COCO+ellipse annotations (repeatable); ANNOTATIONS@F enlarges its images F times first "
+                        "(bicubic), so that photos of small fruit are detected at a reduced working scale")
+    p.add_argument("--val-set", action="append", default=None,
+                   help="validation annotations to report on (ANNOTATIONS@F as for --train-set)")
     p.add_argument("--out", help="the weights file to write (with its .json)")
     p.add_argument("--epochs", type=int, default=8, help="passes over the samples (default 8)")
     p.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default 2e-3)")

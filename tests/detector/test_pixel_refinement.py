@@ -209,3 +209,24 @@ def test_fit_script_adds_the_head_and_keeps_the_rest(tmp_path):
     assert list((tmp_path / "cache").glob("pixref_*.npz"))
     bad = subprocess.run(cmd[:-2] + ["--set-weights", "1,2"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--set-weights" in bad.stderr
+
+
+def test_a_training_set_can_be_enlarged_and_its_gt_follows(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import fit_pixel_refiner as fit
+
+    from detector.augment import resize_affine, transform_known_ellipses
+    from detector.dataset import read_ellipse_coco
+
+    assert fit.parse_set("a/b.json") == ("a/b.json", 1.0) and fit.parse_set("a/b.json@2.5") == ("a/b.json", 2.5)
+    try:
+        fit.parse_set("a/b.json@0.5")
+        raise AssertionError("a shrinking factor must be refused")
+    except fit.InputError as exc:
+        assert "[1, 8]" in str(exc)
+    ann = write_tiny_coco(tmp_path / "set", 1, seed=5)
+    rec = read_ellipse_coco(ann)[0]
+    big = fit.load_image(rec.path, 2.0)
+    assert big.shape[:2] == (2 * rec.height, 2 * rec.width)
+    e = transform_known_ellipses(rec.ellipses, resize_affine(rec.width, rec.height, big.shape[1], big.shape[0]))
+    assert np.allclose(e[:, :2], (rec.ellipses[:, :2] + 0.5) * 2 - 0.5) and np.allclose(e[:, 2:4], 2 * rec.ellipses[:, 2:4])

@@ -131,6 +131,9 @@ class EllipseDetector:
         ``flip``: horizontal-flip test-time augmentation (:mod:`detector.flip_tta`): each image is
         also detected mirrored, at the working scale chosen for it, and the two passes are fused;
         twice the time.
+
+        A model with a pixel refiner (:mod:`detector.pixel_refinement`) then refines the ellipses of
+        each image detected at a working scale of at most ``MAX_WORKING_SCALE`` from crops of the image.
         """
         if isinstance(images, np.ndarray) and images.ndim == 3:
             images = [images]

@@ -159,18 +159,28 @@ def test_fit_learns_to_turn_the_axes_onto_the_painted_ellipse():
     assert mean_angle_error(after) < 0.7 * mean_angle_error(val.ellipses)
 
 
-def _with_pixel_refiner(tmp_path: Path, shift: float) -> tuple[EllipseDetector, EllipseDetector]:
-    """The shipped model with a pixel refiner that moves every centre right by ``shift`` units, and
-    the shipped model as it is."""
+def _without_pixel_refiner(tmp_path: Path) -> Path:
+    """The shipped detector less its own pixel refiner, written to ``tmp_path``."""
     shipped = load_weights(SHIPPED)
+    path = tmp_path / "plain.safetensors"
+    state = {k: v for k, v in shipped.state_dict.items() if not k.startswith("pixel_refiner.")}
+    save_weights(path, state, replace(shipped.config, pixel_refiner_head=False), {"note": "kept"})
+    return path
+
+
+def _with_pixel_refiner(tmp_path: Path, shift: float) -> tuple[EllipseDetector, EllipseDetector]:
+    """The shipped detector with a pixel refiner that moves every centre right by ``shift`` units, and
+    the same detector without one."""
+    plain_path = _without_pixel_refiner(tmp_path)
+    plain_w = load_weights(plain_path)
     path = tmp_path / "pix.safetensors"
     head = PixelRefinerHead()
     with torch.no_grad():
         head.corrections.bias[0] = shift
-    state = {**shipped.state_dict, **{f"pixel_refiner.{k}": v for k, v in head.state_dict().items()}}
-    save_weights(path, state, replace(shipped.config, pixel_refiner_head=True), shipped.metadata)
+    state = {**plain_w.state_dict, **{f"pixel_refiner.{k}": v for k, v in head.state_dict().items()}}
+    save_weights(path, state, replace(plain_w.config, pixel_refiner_head=True), plain_w.metadata)
     model, config, meta = build_model_from_weights(path)
-    plain, pconfig, pmeta = build_model_from_weights(SHIPPED)
+    plain, pconfig, pmeta = build_model_from_weights(plain_path)
     return (EllipseDetector(model, config, torch.device("cpu"), meta),
             EllipseDetector(plain, pconfig, torch.device("cpu"), pmeta))
 
@@ -195,15 +205,16 @@ def test_the_detector_refines_from_pixels_only_at_a_reduced_working_scale(tmp_pa
 def test_fit_script_adds_the_head_and_keeps_the_rest(tmp_path):
     ann = write_tiny_coco(tmp_path / "set", 4, seed=5)
     out = tmp_path / "fitted.safetensors"
-    cmd = [sys.executable, str(ROOT / "scripts" / "fit_pixel_refiner.py"), "--weights", str(SHIPPED), "--train-set",
+    src = _without_pixel_refiner(tmp_path)
+    cmd = [sys.executable, str(ROOT / "scripts" / "fit_pixel_refiner.py"), "--weights", str(src), "--train-set",
            str(ann), "--val-set", str(ann), "--out", str(out), "--epochs", "1", "--batch-size", "8",
            "--cache-dir", str(tmp_path / "cache")]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "all scales:" in r.stdout and "box IoU" in r.stdout
-    before, after = load_weights(SHIPPED), load_weights(out)
+    before, after = load_weights(src), load_weights(out)
     assert after.config == replace(before.config, pixel_refiner_head=True)
-    assert after.metadata["pixel_refiner_fit"]["samples"][0] > 0
+    assert after.metadata["note"] == "kept" and after.metadata["pixel_refiner_fit"]["samples"][0] > 0
     assert all(k.startswith("pixel_refiner.") for k in set(after.state_dict) - set(before.state_dict))
     assert all(torch.equal(before.state_dict[k], after.state_dict[k]) for k in before.state_dict)
     assert list((tmp_path / "cache").glob("pixref_*.npz"))
@@ -229,4 +240,5 @@ def test_a_training_set_can_be_enlarged_and_its_gt_follows(tmp_path):
     big = fit.load_image(rec.path, 2.0)
     assert big.shape[:2] == (2 * rec.height, 2 * rec.width)
     e = transform_known_ellipses(rec.ellipses, resize_affine(rec.width, rec.height, big.shape[1], big.shape[0]))
-    assert np.allclose(e[:, :2], (rec.ellipses[:, :2] + 0.5) * 2 - 0.5) and np.allclose(e[:, 2:4], 2 * rec.ellipses[:, 2:4])
+    assert np.allclose(e[:, :2], (rec.ellipses[:, :2] + 0.5) * 2 - 0.5)
+    assert np.allclose(e[:, 2:4], 2 * rec.ellipses[:, 2:4])

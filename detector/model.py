@@ -316,7 +316,7 @@ class EllipseRCNN(nn.Module):
         # beyond the paper: the refinement from the input image's pixels (detector.pixel_refinement); it
         # needs the input image at its own resolution, so forward never runs it: EllipseDetector does
         self.pixel_refiner = pixel_refiner if pixel_refiner is not None else (
-            PixelRefinerHead() if config is not None and getattr(config, "pixel_refiner_head", False) else None)
+            PixelRefinerHead() if config is not None and config.pixel_refiner_head else None)
 
     @staticmethod
     def parts_from_config(config: ModelConfig) -> dict[str, nn.Module]:

@@ -109,11 +109,14 @@ def crops_to_tensor(crops: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def _as_tensor(x: np.ndarray | Tensor) -> Tensor:
+    return x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x, float))
+
+
 def relative_ellipses(ellipses: np.ndarray | Tensor, frames: np.ndarray | Tensor) -> Tensor:
     """``(N, 5)`` float32: ellipses in their crop's frame, units of L: ``((cx - f_x) / L, (cy - f_y) / L,
     a / L, b / L, theta)``."""
-    e = torch.as_tensor(np.asarray(ellipses, float) if not isinstance(ellipses, Tensor) else ellipses).float()
-    f = torch.as_tensor(np.asarray(frames, float) if not isinstance(frames, Tensor) else frames).float()
+    e, f = _as_tensor(ellipses).float(), _as_tensor(frames).float()
     side = f[:, 2]
     return torch.stack([(e[:, 0] - f[:, 0]) / side, (e[:, 1] - f[:, 1]) / side, e[:, 2] / side, e[:, 3] / side,
                         e[:, 4]], dim=1)
@@ -121,7 +124,7 @@ def relative_ellipses(ellipses: np.ndarray | Tensor, frames: np.ndarray | Tensor
 
 def absolute_ellipses(rel: Tensor, frames: np.ndarray | Tensor) -> Tensor:
     """The inverse of :func:`relative_ellipses`: input px, float64."""
-    f = torch.as_tensor(np.asarray(frames, float) if not isinstance(frames, Tensor) else frames).double()
+    f = _as_tensor(frames).double()
     r, side = rel.double(), f[:, 2]
     return torch.stack([f[:, 0] + r[:, 0] * side, f[:, 1] + r[:, 1] * side, r[:, 2] * side, r[:, 3] * side,
                         r[:, 4]], dim=1)
@@ -131,7 +134,7 @@ def crop_code(rel: Tensor, frames: np.ndarray | Tensor) -> Tensor:
     """``(N, 4)``: the detection's own shape for the head: ``log(b / a)``, ``cos 2 theta``,
     ``sin 2 theta`` and ``log(2a / CODE_SIZE_PX)`` (its size in input pixels: how much detail the crop
     has), from its relative ellipse ``rel`` and crop ``frames``."""
-    f = torch.as_tensor(np.asarray(frames, float) if not isinstance(frames, Tensor) else frames).float()
+    f = _as_tensor(frames).float()
     a = rel[:, 2].clamp(min=1e-6)
     b = rel[:, 3].clamp(min=1e-6)
     return torch.stack([torch.log(b / a), torch.cos(2 * rel[:, 4]), torch.sin(2 * rel[:, 4]),

@@ -5,8 +5,12 @@ Used by the fits of the second-stage heads on the frozen detector (:func:`detect
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
+
+from quadric_slam.errors import InputError
 
 
 def set_row_weights(sizes: list[int], set_weights: list[float] | None = None) -> torch.Tensor:
@@ -19,3 +23,17 @@ def set_row_weights(sizes: list[int], set_weights: list[float] | None = None) ->
     share = share / share.sum()
     n = sum(sizes)
     return torch.cat([torch.full((k,), float(f) * n / max(k, 1)) for k, f in zip(sizes, share)])
+
+
+def parse_set_weights(text: str | None, n_sets: int) -> list[float]:
+    """``--set-weights``: one positive number per ``--train-set`` (default: all 1)."""
+    if text is None:
+        return [1.0] * n_sets
+    try:
+        out = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InputError("--set-weights", None, None, f"expected comma-separated numbers, got {text!r}") from None
+    if len(out) != n_sets or any(not (v > 0 and math.isfinite(v)) for v in out):
+        raise InputError("--set-weights", None, None,
+                         f"expected {n_sets} positive numbers, one per --train-set, got {text!r}")
+    return out

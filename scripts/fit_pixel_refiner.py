@@ -43,7 +43,7 @@ from detector.image_io import read_image_rgb  # noqa: E402
 from detector.inference import EllipseDetector  # noqa: E402
 from detector.pixel_refinement import (CROP_PX, PixelRefinerSamples, applies_at, crop_frames,  # noqa: E402
                                        fit_pixel_refiner, image_pyramid, refine_with_pixels)
-from detector.set_weights import set_row_weights  # noqa: E402
+from detector.set_weights import parse_set_weights  # noqa: E402
 from detector.weights_io import load_weights, save_weights  # noqa: E402
 from quadric_slam.detection_metrics import paired_box_iou  # noqa: E402
 from quadric_slam.ellipse import ellipse_bbox  # noqa: E402
@@ -123,11 +123,10 @@ def samples_for(det: EllipseDetector, spec: str, max_images: int | None, cache: 
             tmp = file.with_suffix(".tmp.npz")
             np.savez(tmp, paths=json.dumps(paths), **arrays)
             tmp.replace(file)
-    frames = crop_frames(arrays["ellipses"])
-    pyramids = []
-    for k, p in enumerate(paths):
-        f = CROP_PX / frames[arrays["image_index"] == k, 2]
-        pyramids.append(image_pyramid(load_image(p, factor), 0.7 * float(f.min())))  # room for the jitter
+    # per image, the smallest crop factor of its samples (crop px per input px), with room for the jitter
+    min_factor = np.full(len(paths), np.inf)
+    np.minimum.at(min_factor, arrays["image_index"], CROP_PX / crop_frames(arrays["ellipses"])[:, 2])
+    pyramids = [image_pyramid(load_image(p, factor), 0.7 * float(f)) for p, f in zip(paths, min_factor)]
     return PixelRefinerSamples(pyramids, **arrays)
 
 
@@ -168,14 +167,7 @@ def run(args: argparse.Namespace) -> int:
     if config.image_size != 0:
         raise InputError(str(args.weights), None, "model.image_size",
                          "the pixel refiner is fitted on native-scale models")
-    if args.set_weights:
-        try:
-            set_weights = [float(x) for x in args.set_weights.split(",")]
-            set_row_weights([1] * len(args.train_set), set_weights)
-        except ValueError as exc:
-            raise InputError("--set-weights", None, None, str(exc)) from None
-    else:
-        set_weights = None
+    set_weights = parse_set_weights(args.set_weights, len(args.train_set))  # checked before the long collection
     det = EllipseDetector.load(args.weights, device="cpu")
     det.model.pixel_refiner = None  # samples are the detections without it
     sha = file_sha256(args.weights)
@@ -193,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
     head = PixelRefinerHead()
     losses = fit_pixel_refiner(head, [s for s in sets if len(s)], epochs=args.epochs, lr=args.lr,
                                batch_size=args.batch_size, seed=args.seed,
-                               set_weights=[w for w, s in zip(set_weights, sets) if len(s)] if set_weights else None,
+                               set_weights=[w for w, s in zip(set_weights, sets) if len(s)],
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     state = {k: v for k, v in weights.state_dict.items() if not k.startswith("pixel_refiner.")}
     dtype = state["roi_heads.ellipse_head.cls_score.weight"].dtype

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import math
 import sys
 from pathlib import Path
 
@@ -49,6 +48,7 @@ from quadric_slam.detection_metrics import paired_box_iou  # noqa: E402
 from quadric_slam.ellipse import ellipse_bbox  # noqa: E402
 from detector.heads import EllipseRefinerHead, RescoringHead  # noqa: E402
 from detector.rescoring import RescoringSamples, collect_samples, fit_rescorer  # noqa: E402
+from detector.set_weights import parse_set_weights  # noqa: E402
 from detector.weights_io import build_model_from_weights, load_weights, save_weights  # noqa: E402
 from quadric_slam.detection_metrics import average_precision  # noqa: E402
 from quadric_slam.errors import InputError, run_command  # noqa: E402
@@ -76,20 +76,6 @@ def parse_train_set(text: str) -> tuple[str, tuple[float, ...] | None]:
     if not sep or not jit or any(c not in "0123456789.," for c in jit):
         return text, None
     return path, parse_jitters(jit)
-
-
-def parse_set_weights(text: str | None, n_sets: int) -> list[float]:
-    """``--set-weights``: one positive number per ``--train-set`` (default: all 1)."""
-    if text is None:
-        return [1.0] * n_sets
-    try:
-        out = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise InputError("--set-weights", None, None, f"expected comma-separated numbers, got {text!r}") from None
-    if len(out) != n_sets or any(not (v > 0 and math.isfinite(v)) for v in out):
-        raise InputError("--set-weights", None, None,
-                         f"expected {n_sets} positive numbers, one per --train-set, got {text!r}")
-    return out
 
 
 def samples_for(model, path: str, fruit_px: float, jitters: tuple[float, ...], max_images: int | None,

@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from quadric_slam.ellipse import ellipse_from_center_and_shape, ellipse_shape_matrix
+
 from .ellipse_coder import normalize_ellipses
 from .set_weights import set_row_weights
 
@@ -180,10 +182,29 @@ def ellipse_pair_loss(pred: Tensor, gt: Tensor) -> Tensor:
 
 
 @torch.no_grad()
+def mirror_relative(rel: Tensor) -> Tensor:
+    """Relative ellipses (:func:`relative_ellipses`) of the crop mirrored left-right (``x -> -x``,
+    ``theta -> -theta``; the crop is symmetric about its frame's centre). Its own inverse."""
+    return rel * torch.tensor([-1.0, 1.0, 1.0, 1.0, -1.0], dtype=rel.dtype, device=rel.device)
+
+
+def mean_of_two(e1: Tensor, e2: Tensor) -> Tensor:
+    """``(N, 5)`` float64: the mean of two ellipses per row: the mean centre and the mean shape matrix
+    ``R diag(a^2, b^2) R^T`` (the angle averaged as a doubled angle, weighted by elongation), as the
+    flip TTA fuses its two passes (:func:`detector.flip_tta.fuse_flip_pair`)."""
+    a, b = e1.double().numpy(), e2.double().numpy()
+    shape = 0.5 * (ellipse_shape_matrix(a) + ellipse_shape_matrix(b))
+    return torch.from_numpy(ellipse_from_center_and_shape(0.5 * (a[:, :2] + b[:, :2]), shape))
+
+
+@torch.no_grad()
 def refine_with_pixels(head: torch.nn.Module, image: np.ndarray, ellipses: np.ndarray,
-                       batch_size: int = 128) -> np.ndarray:
+                       batch_size: int = 128, mirror: bool = True) -> np.ndarray:
     """``(N, 5)`` the ``ellipses`` (input px, normalised) of one RGB uint8 ``image`` refined by ``head``
-    (a :class:`detector.heads.PixelRefinerHead` in eval mode) from their crops."""
+    (a :class:`detector.heads.PixelRefinerHead` in eval mode) from their crops. With ``mirror`` the head
+    also reads each crop mirrored (it was fitted on mirrored crops too), and the two refined ellipses
+    are averaged (:func:`mean_of_two`): twice the head's time, a smaller error (see
+    ``results/pixel_refinement/README.md``)."""
     ellipses = np.asarray(ellipses, float).reshape(-1, 5)
     if not len(ellipses):
         return ellipses.copy()
@@ -195,8 +216,12 @@ def refine_with_pixels(head: torch.nn.Module, image: np.ndarray, ellipses: np.nd
     for i in range(0, len(ellipses), batch_size):
         sl = slice(i, i + batch_size)
         x = crops_to_tensor(extract_crops(image, frames[sl], CROP_PX, pyramid)).to(dev)
-        o = head(x, crop_code(rel[sl], frames[sl]).to(dev)).float().cpu()
-        out.append(apply_corrections(rel[sl], o))
+        refined = apply_corrections(rel[sl], head(x, crop_code(rel[sl], frames[sl]).to(dev)).float().cpu())
+        if mirror:
+            rel_m = mirror_relative(rel[sl])
+            o_m = head(x.flip(-1), crop_code(rel_m, frames[sl]).to(dev)).float().cpu()
+            refined = mean_of_two(refined, mirror_relative(apply_corrections(rel_m, o_m)))
+        out.append(refined)
     refined = normalize_ellipses(absolute_ellipses(torch.cat(out), frames))
     return refined.numpy()
 
@@ -249,9 +274,8 @@ def sample_batch(samples: PixelRefinerSamples, idx: np.ndarray, rng: np.random.G
     if flip is not None and flip.any():
         f = torch.from_numpy(np.asarray(flip, bool))
         x[f] = x[f].flip(-1)
-        sign = torch.tensor([-1.0, 1.0, 1.0, 1.0, -1.0])
-        rel[f] = rel[f] * sign
-        rel_gt[f] = rel_gt[f] * sign
+        rel[f] = mirror_relative(rel[f])
+        rel_gt[f] = mirror_relative(rel_gt[f])
     return x, crop_code(rel, frames), rel, rel_gt
 
 

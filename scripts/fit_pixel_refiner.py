@@ -16,9 +16,10 @@ the same total weight or those of ``--set-weights``). The output is the input mo
 
 ``--val-set`` prints, per validation set, over the detections with a target at a working scale where the
 head runs (and over all): the median centre error over the GT's mean radius, the mean ellipse-box IoU and
-the mean angle error of the elongated GT (a / b >= 1.15), before and after. ``--cache-dir`` keeps each set's
-collected detections (keyed by the weights and the annotations), so a refit is quick. Use training sets
-only for fitting: validation splits judge the result.
+the mean angle error of the elongated GT (a / b >= 1.15), before and after (one pass of the head, and
+the mirror-averaged pair that ``EllipseDetector.predict`` runs). ``--cache-dir`` keeps each set's
+collected detections (keyed by the detector's tensors, less any pixel refiner, and the annotations), so
+a refit is quick. Use training sets only for fitting: validation splits judge the result.
 """
 from __future__ import annotations
 
@@ -44,14 +45,15 @@ from detector.inference import EllipseDetector  # noqa: E402
 from detector.pixel_refinement import (CROP_PX, PixelRefinerSamples, applies_at, crop_frames,  # noqa: E402
                                        fit_pixel_refiner, image_pyramid, refine_with_pixels)
 from detector.set_weights import parse_set_weights  # noqa: E402
-from detector.weights_io import load_weights, save_weights  # noqa: E402
+from detector.weights_io import LoadedWeights, load_weights, save_weights  # noqa: E402
 from quadric_slam.detection_metrics import paired_box_iou  # noqa: E402
 from quadric_slam.ellipse import ellipse_bbox  # noqa: E402
 from quadric_slam.errors import InputError, run_command  # noqa: E402
 from quadric_slam.scene_io import file_sha256  # noqa: E402
 
 #: bumped when the collected samples change meaning, so older cache files are not read
-CACHE_VERSION = 1
+#: (2: keyed by :func:`detector_fingerprint`, not by the weights file's bytes)
+CACHE_VERSION = 2
 #: a GT at least this elongated (a / b) counts in the angle error
 ELONGATED_RATIO = 1.15
 
@@ -105,11 +107,26 @@ def collect(det: EllipseDetector, annotations: str, factor: float, max_images: i
                    "gt": cat(gt, 5), "scales": cat(scales, 0).reshape(-1)}
 
 
+def detector_fingerprint(weights: LoadedWeights) -> str:
+    """sha256 of what the collection depends on: every tensor but the pixel refiner's (collection runs
+    without it) and the config less ``pixel_refiner_head``. A refit from a model that already has a
+    pixel refiner thus reads the samples cached for the same model without one."""
+    h = hashlib.sha256()
+    for k in sorted(weights.state_dict):
+        if not k.startswith("pixel_refiner."):
+            v = weights.state_dict[k]
+            h.update(f"{k}|{v.dtype}|{tuple(v.shape)}|".encode())
+            h.update(v.contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    config = {k: v for k, v in dataclasses.asdict(weights.config).items() if k != "pixel_refiner_head"}
+    h.update(json.dumps(config, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
 def samples_for(det: EllipseDetector, spec: str, max_images: int | None, cache: Path | None,
-                weights_sha: str) -> PixelRefinerSamples:
+                detector_key: str) -> PixelRefinerSamples:
     """The samples of ``spec`` (``ANNOTATIONS[@FACTOR]``), from ``cache`` when it has them."""
     annotations, factor = parse_set(spec)
-    text = f"{CACHE_VERSION}|{weights_sha}|{Path(annotations).resolve()}|{file_sha256(annotations)}|{max_images}"
+    text = f"{CACHE_VERSION}|{detector_key}|{Path(annotations).resolve()}|{file_sha256(annotations)}|{max_images}"
     key = hashlib.sha256((text + (f"|{factor}" if factor != 1.0 else "")).encode()).hexdigest()[:16]
     file = cache / f"pixref_{Path(annotations).parent.name}_{key}.npz" if cache else None
     if file is not None and file.exists():
@@ -150,11 +167,11 @@ def summary(before: np.ndarray, after: np.ndarray, gt: np.ndarray) -> str:
     return "; ".join(parts)
 
 
-def report(head: PixelRefinerHead, s: PixelRefinerSamples) -> str:
+def report(head: PixelRefinerHead, s: PixelRefinerSamples, mirror: bool) -> str:
     after = s.ellipses.copy()
     for k, pyr in enumerate(s.pyramids):
         rows = np.flatnonzero(s.image_index == k)
-        after[rows] = refine_with_pixels(head, pyr[0], s.ellipses[rows])
+        after[rows] = refine_with_pixels(head, pyr[0], s.ellipses[rows], mirror=mirror)
     runs = np.array([applies_at(float(x)) for x in s.scales], bool)
     text = f"where it runs (scale <= limit): {summary(s.ellipses[runs], after[runs], s.gt[runs])}" if runs.any() else ""
     return text + f"\n    all scales: {summary(s.ellipses, after, s.gt)}"
@@ -171,13 +188,14 @@ def run(args: argparse.Namespace) -> int:
     det = EllipseDetector.load(args.weights, device="cpu")
     det.model.pixel_refiner = None  # samples are the detections without it
     sha = file_sha256(args.weights)
+    fingerprint = detector_fingerprint(weights)
     cache = Path(args.cache_dir) if args.cache_dir else None
     sets = []
     for path in args.train_set:
-        s = samples_for(det, path, args.max_images, cache, sha)
+        s = samples_for(det, path, args.max_images, cache, fingerprint)
         print(f"{path}: {len(s)} samples from {len(s.pyramids)} images", file=sys.stderr)
         sets.append(s)
-    vals = [(path, samples_for(det, path, args.max_images, cache, sha)) for path in args.val_set or []]
+    vals = [(path, samples_for(det, path, args.max_images, cache, fingerprint)) for path in args.val_set or []]
     if args.collect_only:
         return 0
     if not sum(len(s) for s in sets):
@@ -199,7 +217,9 @@ def run(args: argparse.Namespace) -> int:
     save_weights(args.out, state, dataclasses.replace(config, pixel_refiner_head=True), meta)
     print(f"wrote {args.out} (pixel refiner fitted on {sum(len(s) for s in sets)} detections)")
     for path, s in vals:
-        print(f"{path}: {report(head, s)}")
+        for mirror in (False, True):
+            print(f"{path}{' (mirror-averaged, as predict runs it)' if mirror else ' (one pass)'}: "
+                  f"{report(head, s, mirror)}")
     return 0
 
 

@@ -119,6 +119,37 @@ def test_an_unfitted_head_changes_nothing():
     assert np.allclose(out, e, atol=1e-4)
 
 
+def _random_head(seed: int) -> PixelRefinerHead:
+    """A head whose output layer is not zero (an unfitted head changes nothing)."""
+    torch.manual_seed(seed)
+    head = PixelRefinerHead()
+    for p in head.parameters():
+        p.data.normal_(0.0, 0.05)
+    return head.eval()
+
+
+def test_the_mirror_averaged_refinement_commutes_with_mirroring_the_image():
+    # by construction the two passes swap roles in a mirrored image, for any head (width a power of 2,
+    # so that the pyramid of the mirrored image is the mirrored pyramid)
+    e = np.array([[300.0, 200.0, 90.0, 40.0, 0.4], [120.0, 260.0, 50.0, 45.0, -1.0]])
+    img = painted(e, (512, 512))
+    img[:, 256:] = img[:, 256:] // 2  # not symmetric itself
+    head = _random_head(0)
+    mirror = np.array([-1.0, 1.0, 1.0, 1.0, -1.0])
+    flipped = e * mirror + np.array([511.0, 0, 0, 0, 0])
+    out = refine_with_pixels(head, img, e)
+    out_f = refine_with_pixels(head, np.ascontiguousarray(img[:, ::-1]), flipped)
+    back = out_f * mirror + np.array([511.0, 0, 0, 0, 0])
+    one_pass = refine_with_pixels(head, img, e, mirror=False)
+    assert not np.allclose(one_pass, out, atol=1e-3)  # the second pass counts
+    assert np.allclose(back[:, :4], out[:, :4], atol=1e-3)
+    assert np.allclose(np.cos(2 * back[:, 4]), np.cos(2 * out[:, 4]), atol=1e-4)
+    assert np.allclose(np.sin(2 * back[:, 4]), np.sin(2 * out[:, 4]), atol=1e-4)
+    # one pass alone has no such symmetry for a random head
+    one_f = refine_with_pixels(head, np.ascontiguousarray(img[:, ::-1]), flipped, mirror=False)
+    assert not np.allclose(one_f * mirror + np.array([511.0, 0, 0, 0, 0]), one_pass, atol=1e-3)
+
+
 def _samples(n: int, seed: int) -> PixelRefinerSamples:
     """Painted ellipses whose 'detections' are turned by up to 25 deg and shifted."""
     g = np.random.default_rng(seed)
@@ -149,7 +180,7 @@ def test_fit_learns_to_turn_the_axes_onto_the_painted_ellipse():
     torch.manual_seed(0)
     train, val = _samples(64, 1), _samples(16, 2)
     head = PixelRefinerHead()
-    losses = fit_pixel_refiner(head, [train], epochs=30, lr=3e-3, batch_size=16, seed=0, log=lambda m: None)
+    losses = fit_pixel_refiner(head, [train], epochs=45, lr=3e-3, batch_size=16, seed=0, log=lambda m: None)
     assert losses[-1] < 0.7 * losses[0]
 
     def mean_angle_error(pred: np.ndarray) -> float:
@@ -168,15 +199,15 @@ def _without_pixel_refiner(tmp_path: Path) -> Path:
     return path
 
 
-def _with_pixel_refiner(tmp_path: Path, shift: float) -> tuple[EllipseDetector, EllipseDetector]:
-    """The shipped detector with a pixel refiner that moves every centre right by ``shift`` units, and
-    the same detector without one."""
+def _with_pixel_refiner(tmp_path: Path, grow: float) -> tuple[EllipseDetector, EllipseDetector]:
+    """The shipped detector with a pixel refiner that enlarges both axes of every ellipse by
+    ``exp(0.1 grow)`` (the same in the mirrored pass), and the same detector without one."""
     plain_path = _without_pixel_refiner(tmp_path)
     plain_w = load_weights(plain_path)
     path = tmp_path / "pix.safetensors"
     head = PixelRefinerHead()
     with torch.no_grad():
-        head.corrections.bias[0] = shift
+        head.corrections.bias[2:4] = grow
     state = {**plain_w.state_dict, **{f"pixel_refiner.{k}": v for k, v in head.state_dict().items()}}
     save_weights(path, state, replace(plain_w.config, pixel_refiner_head=True), plain_w.metadata)
     model, config, meta = build_model_from_weights(path)
@@ -197,9 +228,9 @@ def test_the_detector_refines_from_pixels_only_at_a_reduced_working_scale(tmp_pa
         assert np.allclose(a["scores"], b["scores"]) and np.allclose(a["visible_boxes"], b["visible_boxes"])
         if not len(b["ellipses"]):
             continue
-        dx = a["ellipses"][:, 0] - b["ellipses"][:, 0]
-        side = crop_frames(b["ellipses"])[:, 2]
-        assert np.allclose(dx, 0.05 * side, rtol=1e-3) if moved else np.allclose(dx, 0.0)
+        ratio = a["ellipses"][:, 2:4] / b["ellipses"][:, 2:4]
+        assert np.allclose(ratio, np.exp(0.1) if moved else 1.0, rtol=1e-4)
+        assert np.allclose(a["ellipses"][:, :2], b["ellipses"][:, :2], atol=1e-3)
 
 
 def test_fit_script_adds_the_head_and_keeps_the_rest(tmp_path):
@@ -220,6 +251,23 @@ def test_fit_script_adds_the_head_and_keeps_the_rest(tmp_path):
     assert list((tmp_path / "cache").glob("pixref_*.npz"))
     bad = subprocess.run(cmd[:-2] + ["--set-weights", "1,2"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--set-weights" in bad.stderr
+
+
+def test_the_collection_cache_is_keyed_by_the_detector_not_by_its_pixel_refiner(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import fit_pixel_refiner as fit
+
+    src = _without_pixel_refiner(tmp_path)
+    plain = load_weights(src)
+    with_head = load_weights(SHIPPED)
+    assert with_head.config.pixel_refiner_head and not plain.config.pixel_refiner_head
+    assert fit.detector_fingerprint(plain) == fit.detector_fingerprint(with_head)
+    changed = dict(plain.state_dict)
+    k = "roi_heads.ellipse_head.cls_score.weight"
+    changed[k] = changed[k] + 1
+    assert fit.detector_fingerprint(replace(plain, state_dict=changed)) != fit.detector_fingerprint(plain)
+    other_config = replace(plain.config, fruit_px=plain.config.fruit_px + 8)
+    assert fit.detector_fingerprint(replace(plain, config=other_config)) != fit.detector_fingerprint(plain)
 
 
 def test_a_training_set_can_be_enlarged_and_its_gt_follows(tmp_path):

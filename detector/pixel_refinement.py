@@ -14,6 +14,10 @@ reads what the working scale threw away: a crop of the *input* image around each
   detection's own shape (:func:`crop_code`), gives six corrections (:func:`apply_corrections`): the
   centre shift in units of L, log factors of the two semi-axes, and a shift of the doubled-angle
   vector ``(cos 2 theta, sin 2 theta)`` (no wrap at +-pi/2). The output layer starts at zero.
+- **Both ways round** (:func:`refine_with_pixels`, ``mirror``, on by default): the head also reads each
+  crop mirrored left-right (it was fitted on mirrored crops too), and the two refined ellipses are
+  averaged (:func:`mean_of_two`, the mean centre and shape matrix, as the flip TTA fuses its passes).
+  The result then mirrors exactly with the image; it costs a second pass of the small head only.
 - **When** (:func:`applies_at`): only on images whose working scale is at most
   :data:`MAX_WORKING_SCALE`, where the input holds at least ``1 / MAX_WORKING_SCALE`` times the
   detector's pixels across an object. Elsewhere the crop would hold nothing the features lacked.

@@ -185,7 +185,6 @@ def ellipse_pair_loss(pred: Tensor, gt: Tensor) -> Tensor:
         shape, zero, beta=0.05, reduction="none")
 
 
-@torch.no_grad()
 def mirror_relative(rel: Tensor) -> Tensor:
     """Relative ellipses (:func:`relative_ellipses`) of the crop mirrored left-right (``x -> -x``,
     ``theta -> -theta``; the crop is symmetric about its frame's centre). Its own inverse."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from quadric_slam.detection_metrics import box_iou_matrix
-from quadric_slam.ellipse import ellipse_from_center_and_shape, ellipse_bbox, ellipse_shape_matrix
+from quadric_slam.ellipse import ellipse_bbox, mean_ellipse_pairs
 
 from .augment import hflip_affine, transform_box_corners, transform_ellipses
 
@@ -61,8 +61,7 @@ def fuse_flip_pair(d: dict, m: dict, iou: float = FUSE_IOU) -> dict:
         """The pairs (their mean unless ``paired`` is given), then the lone rows of each pass."""
         return np.concatenate([0.5 * (a[i] + b[j]) if paired is None else paired, a[only1], b[only2]])
 
-    shape = 0.5 * (ellipse_shape_matrix(e1[i]) + ellipse_shape_matrix(e2[j]))
-    fused = ellipse_from_center_and_shape(0.5 * (e1[i, :2] + e2[j, :2]), shape) if len(i) else np.zeros((0, 5))
+    fused = mean_ellipse_pairs(e1[i], e2[j])
     scores = joined(UNPAIRED_SCORE * s1, UNPAIRED_SCORE * s2, paired=0.5 * (s1[i] + s2[j]))
     boxes = [np.asarray(x["visible_boxes"], float).reshape(-1, 4) for x in (d, m)]
     out = {"ellipses": joined(e1, e2, paired=fused), "scores": scores, "visible_boxes": joined(*boxes),

@@ -16,7 +16,7 @@ reads what the working scale threw away: a crop of the *input* image around each
   vector ``(cos 2 theta, sin 2 theta)`` (no wrap at +-pi/2). The output layer starts at zero.
 - **Both ways round** (:func:`refine_with_pixels`, ``mirror``, on by default): the head also reads each
   crop mirrored left-right (it was fitted on mirrored crops too), and the two refined ellipses are
-  averaged (:func:`mean_of_two`, the mean centre and shape matrix, as the flip TTA fuses its passes).
+  averaged (:func:`quadric_slam.ellipse.mean_ellipse_pairs`, as the flip TTA fuses its passes).
   The result then mirrors exactly with the image; it costs a second pass of the small head only.
 - **When** (:func:`applies_at`): only on images whose working scale is at most
   :data:`MAX_WORKING_SCALE`, where the input holds at least ``1 / MAX_WORKING_SCALE`` times the
@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from quadric_slam.ellipse import ellipse_from_center_and_shape, ellipse_shape_matrix
+from quadric_slam.ellipse import mean_ellipse_pairs
 
 from .ellipse_coder import normalize_ellipses
 from .set_weights import set_row_weights
@@ -191,22 +191,13 @@ def mirror_relative(rel: Tensor) -> Tensor:
     return rel * torch.tensor([-1.0, 1.0, 1.0, 1.0, -1.0], dtype=rel.dtype, device=rel.device)
 
 
-def mean_of_two(e1: Tensor, e2: Tensor) -> Tensor:
-    """``(N, 5)`` float64: the mean of two ellipses per row: the mean centre and the mean shape matrix
-    ``R diag(a^2, b^2) R^T`` (the angle averaged as a doubled angle, weighted by elongation), as the
-    flip TTA fuses its two passes (:func:`detector.flip_tta.fuse_flip_pair`)."""
-    a, b = e1.double().numpy(), e2.double().numpy()
-    shape = 0.5 * (ellipse_shape_matrix(a) + ellipse_shape_matrix(b))
-    return torch.from_numpy(ellipse_from_center_and_shape(0.5 * (a[:, :2] + b[:, :2]), shape))
-
-
 @torch.no_grad()
 def refine_with_pixels(head: torch.nn.Module, image: np.ndarray, ellipses: np.ndarray,
                        batch_size: int = 128, mirror: bool = True) -> np.ndarray:
     """``(N, 5)`` the ``ellipses`` (input px, normalised) of one RGB uint8 ``image`` refined by ``head``
     (a :class:`detector.heads.PixelRefinerHead` in eval mode) from their crops. With ``mirror`` the head
     also reads each crop mirrored (it was fitted on mirrored crops too), and the two refined ellipses
-    are averaged (:func:`mean_of_two`): twice the head's time, a smaller error (see
+    are averaged (:func:`quadric_slam.ellipse.mean_ellipse_pairs`): twice the head's time, a smaller error (see
     ``results/pixel_refinement/README.md``)."""
     ellipses = np.asarray(ellipses, float).reshape(-1, 5)
     if not len(ellipses):
@@ -223,7 +214,8 @@ def refine_with_pixels(head: torch.nn.Module, image: np.ndarray, ellipses: np.nd
         if mirror:
             rel_m = mirror_relative(rel[sl])
             o_m = head(x.flip(-1), crop_code(rel_m, frames[sl]).to(dev)).float().cpu()
-            refined = mean_of_two(refined, mirror_relative(apply_corrections(rel_m, o_m)))
+            back = mirror_relative(apply_corrections(rel_m, o_m))
+            refined = torch.from_numpy(mean_ellipse_pairs(refined.double().numpy(), back.double().numpy()))
         out.append(refined)
     refined = normalize_ellipses(absolute_ellipses(torch.cat(out), frames))
     return refined.numpy()

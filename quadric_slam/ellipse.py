@@ -127,6 +127,15 @@ def ellipse_from_center_and_shape(ctr: np.ndarray, m: np.ndarray) -> np.ndarray:
     return out
 
 
+def mean_ellipse_pairs(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """``(N, 5)``: the mean of ellipses ``e1[k]`` and ``e2[k]`` (both ``(N, 5)``, pixels / radians): the mean
+    centre and the mean shape matrix ``M = R diag(a^2, b^2) R^T`` (:func:`ellipse_shape_matrix`), so the
+    angle is averaged as a doubled angle weighted by elongation and ``a`` / ``b`` never swap."""
+    a, b = np.asarray(e1, float).reshape(-1, 5), np.asarray(e2, float).reshape(-1, 5)
+    shape = 0.5 * (ellipse_shape_matrix(a) + ellipse_shape_matrix(b))
+    return ellipse_from_center_and_shape(0.5 * (a[:, :2] + b[:, :2]), shape)
+
+
 def dual_conic_to_ellipse(dual_conics: np.ndarray) -> np.ndarray:
     """Read an ellipse back from a dual conic ``C*`` given up to scale (and sign).
 

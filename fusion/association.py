@@ -31,9 +31,10 @@ Only the camera poses and the ellipses are used (no appearance). The method:
 6. **Verification with the full ellipsoid** (:mod:`fusion.verification`): each
    track's closed-form ellipsoid is fitted and every member tested against its
    exact image; members that do not fit are swapped with another track's,
-   replaced or evicted, tracks whose ellipsoids coincide are merged, and
-   two-view tracks take the epipolar tangency test. What remains is reported
-   unassigned.
+   replaced or evicted, tracks whose ellipsoids coincide are merged, three-view
+   tracks that fit badly lose the member the pairwise tangency test points at,
+   and two-view tracks take the epipolar tangency test. What remains is
+   reported unassigned.
 
 When a detection carries an ``object_id`` (a known association), it is used
 as is: those detections form their tracks directly and take no part in the

@@ -20,7 +20,12 @@ track is tested against the ellipsoid its own detections fix:
    another track later).
 4. **Merge**: two tracks in disjoint views whose ellipsoids coincide (centres closer than
    ``merge_center_fraction`` of the mean radius) become one track when the merged fit fits.
-5. **Two-view tracks**: the epipolar tangency test of exact conics. Every plane through the two
+5. **Three-view pruning**: three views fix an ellipsoid with little to spare, so a foreign member drags the
+   closed form and its misfit spreads over the right members too; the worst misfit says that a track is
+   wrong but not which member is. A three-view track whose worst misfit exceeds ``prune_misfit`` is tested
+   pair by pair with the two-view test below: the member whose absence leaves the most consistent pair is
+   dropped, when that pair passes at ``prune_pair_pass`` of its gate (the detection becomes unassigned).
+6. **Two-view tracks**: the epipolar tangency test of exact conics. Every plane through the two
    camera centres is an epipolar plane; the two planes tangent to the object are tangent to both
    viewing cones, so the two epipolar lines tangent to ellipse ``i`` and those tangent to ellipse ``j``
    belong to the same two planes. With the pencil ``pi(psi) = cos(psi) pi_a + sin(psi) pi_b`` and
@@ -81,6 +86,14 @@ class VerificationConfig:
     tangency_rel: float = 0.2
     """Two-view test: discrepancy forgiven regardless of size (the gate is
     ``tangency_rel + tangency_tol_px / (2 s)``)."""
+    prune_misfit: float = 0.4
+    """Three-view pruning (step 5 of the module docstring): a three-view track whose worst misfit exceeds this is
+    tested pair by pair (inf: never). On the validation scenes (data/{val3d,fit3d}_b512, shipped detector) the worst
+    misfit of three-view tracks whose detections are all of their object is 0.33 at the 90th percentile, that of
+    tracks holding another object's detection 0.36 at the 10th."""
+    prune_pair_pass: float = 0.5
+    """Three-view pruning: the pair left without the pruned member must pass the two-view test at this fraction of
+    its gate (``tangency_rel + tangency_tol_px / (2 s)``)."""
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -244,6 +257,7 @@ class TrackVerifier:
                 if not self._best_move(t, tracks, fits, owner, free):
                     break
         tracks, fits = self._merge(tracks, fits)
+        tracks, fits = self._prune_three_view(tracks, fits)
         keep_t, keep_e = [], []
         for t, f in zip(tracks, fits):
             if len(t) < 2:
@@ -338,6 +352,36 @@ class TrackVerifier:
         proj = np.broadcast_to(self.stack.P[view], (len(ell), 3, 4))
         m = misfits(member_residuals(proj, ell, e), ell, self.config)
         return [c for c, mc in zip(cands, m[1:]) if mc <= max(self.config.screen_misfit, m[0])]
+
+    def pair_discrepancies(self, track: dict[int, int]) -> np.ndarray:
+        """For a three-view track (views sorted): per member ``i``, the tangency discrepancy of the pair of the
+        other two, as a fraction of that pair's two-view gate (:func:`tangency_passes`: <= 1 passes)."""
+        views = sorted(track)
+        ell = [self.ellipses[v][track[v]] for v in views]
+        out = np.empty(3)
+        for i, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
+            s = min(float(np.sqrt(ell[a][2] * ell[a][3])), float(np.sqrt(ell[b][2] * ell[b][3])))
+            gate = self.config.tangency_rel + self.config.tangency_tol_px / (2 * s)
+            out[i] = epipolar_tangency_discrepancy(self.cameras[views[a]], self.cameras[views[b]], ell[a], ell[b]) / gate
+        return out
+
+    def _prune_three_view(self, tracks, fits):
+        """Three-view tracks that fit badly (worst misfit > ``prune_misfit``) lose the member whose absence leaves
+        the most consistent pair, when that pair passes at ``prune_pair_pass`` of its gate. The closed form is pulled
+        by a foreign member, so the worst misfit often sits on a right one; the pairs point at the foreign one (on
+        the validation scenes the pair rule names the foreign member of 27 of 35 such tracks, the worst misfit 8)."""
+        if not np.isfinite(self.config.prune_misfit):
+            return tracks, fits
+        for t, (track, fit) in enumerate(zip(tracks, fits)):
+            if len(track) != 3 or max(fit.misfit.values()) <= self.config.prune_misfit:
+                continue
+            r = self.pair_discrepancies(track)
+            i = int(np.argmin(r))
+            if r[i] <= self.config.prune_pair_pass:
+                v = sorted(track)[i]
+                tracks[t] = {k: x for k, x in track.items() if k != v}
+                fits[t] = self.fit(tracks[t])
+        return tracks, fits
 
     def _merge(self, tracks, fits):
         """Merge pairs of tracks in disjoint views whose fitted ellipsoids have nearly the same centre."""

@@ -93,6 +93,44 @@ def test_a_foreign_member_is_replaced_by_the_free_true_detection_or_evicted():
     assert fixed == [{v: d for v, d in bad.items() if v != view}]  # evicted
 
 
+@pytest.mark.parametrize("seed", [7, 8, 9])
+def test_a_three_view_track_loses_the_foreign_member_the_pairs_point_at(seed):
+    """Object A missed in view 2, its track given neighbour B's detection there (B left with views 0 and 1): the
+    pairwise tangency test drops B's detection from A's track; without the pruning it stays. The repair moves are
+    off (``max_moves_per_track=0``) to test the pruning alone: with exact ellipses they may clear this case too,
+    with a detector's noise they mostly do not (the validation figures of ``VerificationConfig.prune_misfit``)."""
+    scene = make_scene(seed, n_objects=12, n_views=3, width=128, height=128, cone_deg=35, fruit=True)
+    names, cams, ells = _lists(scene)
+    truth_tracks = [t for t in _true_tracks(scene, names) if len(t) == 3]
+    a, b = _closest_pair_in_view(scene, names, truth_tracks, 2)
+    keep = np.arange(len(ells[2])) != truth_tracks[a][2]
+    new_index = np.cumsum(keep) - 1  # detection indices of view 2 once A's is gone
+    ells_missed = [ells[0], ells[1], ells[2][keep]]
+    tracks = [{v: (int(new_index[d]) if v == 2 else d) for v, d in tr.items()} for tr in truth_tracks]
+    foreign = {0: tracks[a][0], 1: tracks[a][1], 2: tracks[b].pop(2)}
+    tracks[a] = foreign
+    free = [np.ones(len(e), bool) for e in ells_missed]
+    no_moves = VerificationConfig(max_moves_per_track=0)
+    pruned, _ = TrackVerifier(cams, ells_missed, no_moves).verify([dict(t) for t in tracks], free)
+    assert {0: foreign[0], 1: foreign[1]} in pruned and foreign not in pruned  # A from its own two views
+    assert tracks[b] in pruned  # B from its two views
+    assert sum(len(t) == 3 for t in pruned) == sum(len(t) == 3 for t in tracks) - 1  # no other track loses a view
+    off = VerificationConfig(max_moves_per_track=0, prune_misfit=float("inf"))
+    kept, _ = TrackVerifier(cams, ells_missed, off).verify([dict(t) for t in tracks], free)
+    assert foreign in kept
+
+
+def test_three_view_tracks_of_slightly_noisy_ellipses_keep_their_views():
+    """Half a pixel of noise on every ellipse parameter: no true three-view track is pruned."""
+    rng = np.random.default_rng(3)
+    scene = make_scene(13, n_objects=12, n_views=3, width=512, height=512, cone_deg=40, fruit=True)
+    names, cams, ells = _lists(scene)
+    noisy = [e + np.c_[rng.normal(0, 0.5, (len(e), 4)), rng.normal(0, 0.01, len(e))] for e in ells]
+    tracks = [t for t in _true_tracks(scene, names) if len(t) == 3]
+    out, _ = TrackVerifier(cams, noisy).verify([dict(t) for t in tracks], [np.ones(len(e), bool) for e in noisy])
+    assert sorted(map(sorted, (t.items() for t in out))) == sorted(map(sorted, (t.items() for t in tracks)))
+
+
 def test_tracks_of_one_object_in_disjoint_views_are_merged():
     scene = make_scene(12, n_objects=5, n_views=6, width=320, height=240, cone_deg=45)
     names, cams, ells = _lists(scene)

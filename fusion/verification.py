@@ -173,10 +173,15 @@ def epipolar_tangency_discrepancy(cam_i: Camera, cam_j: Camera, ellipse_i: np.nd
 
 def tangency_passes(cam_i: Camera, cam_j: Camera, ellipse_i: np.ndarray, ellipse_j: np.ndarray,
                     config: VerificationConfig) -> bool:
-    """Two detections pass the epipolar tangency test: discrepancy <= ``tangency_rel + tangency_tol_px / (2 s)``."""
+    """Two detections pass the epipolar tangency test: discrepancy <= :func:`tangency_gate`."""
+    gate = tangency_gate(ellipse_i, ellipse_j, config)
+    return epipolar_tangency_discrepancy(cam_i, cam_j, ellipse_i, ellipse_j) <= gate
+
+
+def tangency_gate(ellipse_i: np.ndarray, ellipse_j: np.ndarray, config: VerificationConfig) -> float:
+    """The two-view test's gate ``tangency_rel + tangency_tol_px / (2 s)``, ``s`` the smaller mean radius (px)."""
     s = min(float(np.sqrt(ellipse_i[2] * ellipse_i[3])), float(np.sqrt(ellipse_j[2] * ellipse_j[3])))
-    return (epipolar_tangency_discrepancy(cam_i, cam_j, ellipse_i, ellipse_j)
-            <= config.tangency_rel + config.tangency_tol_px / (2 * s))
+    return config.tangency_rel + config.tangency_tol_px / (2 * s)
 
 
 # ----------------------------------------------------------------------------- tracks
@@ -360,9 +365,8 @@ class TrackVerifier:
         ell = [self.ellipses[v][track[v]] for v in views]
         out = np.empty(3)
         for i, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
-            s = min(float(np.sqrt(ell[a][2] * ell[a][3])), float(np.sqrt(ell[b][2] * ell[b][3])))
-            gate = self.config.tangency_rel + self.config.tangency_tol_px / (2 * s)
-            out[i] = epipolar_tangency_discrepancy(self.cameras[views[a]], self.cameras[views[b]], ell[a], ell[b]) / gate
+            out[i] = (epipolar_tangency_discrepancy(self.cameras[views[a]], self.cameras[views[b]], ell[a], ell[b])
+                      / tangency_gate(ell[a], ell[b], self.config))
         return out
 
     def _prune_three_view(self, tracks, fits):

@@ -11,7 +11,8 @@ That is the usual rule of ensembles (weighted boxes fusion): at the default thre
 detection survives alone only if the model was sure of it.
 
 Twice the detector's time. ``EllipseDetector.predict(..., flip=True)``; ``--flip-tta`` on
-``python -m detector detect``, ``localize`` and ``python -m eval real-photos``.
+``python -m detector detect`` and ``python -m eval real-photos``; on by default in ``localize``
+(``fusion.localize.DEFAULT_FLIP_TTA``, ``--no-flip-tta`` for one pass).
 """
 from __future__ import annotations
 

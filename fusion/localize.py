@@ -92,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "default: chosen per image from probe passes")
     size.add_argument("--fruit-px", type=positive_float, default=None,
                       help="typical fruit diameter in the images (px); sets the working scale instead of --scale")
-    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
+    p.add_argument("--flip-tta", action=argparse.BooleanOptionalAction, default=None,
+                   help=FLIP_TTA_HELP + ("; on by default here (--no-flip-tta: one pass, half the detector's time)"
+                                         if DEFAULT_FLIP_TTA else ""))
     p.add_argument("--score-thresh", type=score_fraction, default=None,
                    help=f"use detections scoring at least this (default {DEFAULT_SCORE_THRESH} for the detector's own; "
                         "with --detections, all unless given; detections without a score are kept)")
@@ -212,10 +214,19 @@ def _inside(path: Path, folder: Path) -> str | None:
 #: weak one; 0.05 is as good there, 0.1 keeps a margin against the clutter of real photos.
 DEFAULT_SCORE_THRESH = 0.1
 
+#: localize detects each view also mirrored (horizontal-flip test-time augmentation, :mod:`detector.flip_tta`)
+#: unless told ``--no-flip-tta``. Chosen on the validation scenes (results/flip_tta/README.md, seventeenth
+#: session): with the shipped detector and the three-view pruning it finds more of the fruit seen in all views
+#: on four of five sets (96.7 -> 98.3, 97.4 -> 96.9, 82.4 -> 86.3, 92.8 -> 95.6 and 74.5 -> 78.4 %) and takes
+#: the long axis at 512 px from 12.7 / 11.7 / 22.9 to 11.9 / 11.5 / 22.5 deg, for twice the detector's time.
+#: ``python -m detector detect`` keeps one pass (its 640x480 speed goal; the F1 of real photos at the
+#: calibrated threshold does not move with it).
+DEFAULT_FLIP_TTA = True
+
 
 def detect_images(detector, images: dict[str, np.ndarray], progress: bool = False, scale: float | None = None,
                   fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH,
-                  flip: bool = False) -> dict[str, list[Detection]]:
+                  flip: bool = DEFAULT_FLIP_TTA) -> dict[str, list[Detection]]:
     """Run a loaded ``EllipseDetector`` on every image, one ``predict`` call per image; ``scale`` /
     ``fruit_px`` set the working scale (native-scale models; default: automatic per image);
     detections scoring below ``score_thresh`` are dropped (None: the model's own threshold);
@@ -231,7 +242,7 @@ def detect_images(detector, images: dict[str, np.ndarray], progress: bool = Fals
 
 def run_detector(weights: str | None, images: dict[str, np.ndarray], progress: bool, scale: float | None = None,
                  fruit_px: float | None = None, score_thresh: float | None = DEFAULT_SCORE_THRESH,
-                 flip: bool = False) -> dict[str, list[Detection]]:
+                 flip: bool = DEFAULT_FLIP_TTA) -> dict[str, list[Detection]]:
     """Ellipse R-CNN on every image (imported here so fusion works without torch loaded)."""
     from detector.inference import EllipseDetector
 
@@ -378,7 +389,9 @@ def run(args: argparse.Namespace) -> int:
     check_out_dir(out, rrd)
     if args.detections:
         unused = [flag for flag, v in (("--weights", args.weights), ("--scale", args.scale),
-                                       ("--fruit-px", args.fruit_px), ("--flip-tta", args.flip_tta)) if v]
+                                       ("--fruit-px", args.fruit_px),
+                                       ("--flip-tta" if args.flip_tta else "--no-flip-tta", args.flip_tta is not None))
+                  if v]
         if unused:
             print(f"{PROG}: warning: {', '.join(unused)} set how the detector runs; with --detections it does not "
                   "run, so they are ignored", file=sys.stderr)
@@ -390,7 +403,8 @@ def run(args: argparse.Namespace) -> int:
                           for n, ds in detections.items()}
     else:
         thresh = DEFAULT_SCORE_THRESH if args.score_thresh is None else args.score_thresh
-        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh, args.flip_tta)
+        flip = DEFAULT_FLIP_TTA if args.flip_tta is None else args.flip_tta
+        detections = run_detector(args.weights, images, progress, args.scale, args.fruit_px, thresh, flip)
     detections = {n: list(detections.get(n, [])) for n in cameras}  # every view, in the poses' order
 
     # a large run writes its recording and size plot through a helper process (fusion.output_worker)

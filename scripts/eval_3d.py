@@ -22,7 +22,9 @@ Rows (each over every ``setting_XX`` folder of the scene set):
 * ``Mask R-CNN+, 3 views`` (with ``--baseline-weights``; no sigma).
 
 Each image is run through the detector once per weights file (one image per
-``predict`` call, as ``localize`` does); the detections are cached as
+``predict`` call, as ``localize`` does; both ways round, the horizontal-flip
+test-time augmentation that ``localize`` runs by default, unless
+``--no-flip-tta``); the detections are cached as
 ``detections.json`` files (a temporary folder, or ``--cache-dir`` to keep and
 reuse them), so the two 3-view rows share them. Per setting the code is the one
 ``localize --views S --poses S/poses.json --gt S/gt.json [--weights W] [--no-sigma]``
@@ -62,7 +64,7 @@ from detector.weights_io import config_path_for
 from eval.association_metrics import association_precision_recall, label_detections, object_track_labels
 from eval.detector_eval import command_line, sha256_prefix
 from fusion.association import AssociationConfig
-from fusion.localize import DEFAULT_SCORE_THRESH, detect_images, read_images, score_fraction
+from fusion.localize import DEFAULT_FLIP_TTA, DEFAULT_SCORE_THRESH, detect_images, read_images, score_fraction
 from fusion.pipeline import localize_detections
 from fusion.report import ELONGATED_RATIO, _means, build_report
 from quadric_slam.ellipsoid import project_ellipsoids
@@ -281,7 +283,9 @@ def _f(x, spec=".1f") -> str:
 def markdown(doc: dict) -> str:
     lines = ["# 3D localization on the fruit scenes (the paper's Table 3D)", "",
              f"Command: `{doc['command']}`", "",
-             "Weights: " + ", ".join(f"`{w}` (sha256 {h})" for w, h in doc["weights_sha256"].items()), "",
+             "Weights: " + ", ".join(f"`{w}` (sha256 {h})" for w, h in doc["weights_sha256"].items())
+             + ("; each image detected as it is and mirrored (flip TTA, localize's default)" if doc.get("flip_tta")
+                else "; each image detected once (`--no-flip-tta`)"), "",
              "| Method | rotation (deg) | position (cm) | size (%) | long axis, elongated kinds (deg) | recall | "
              "found of those seen in all views | false objects (total / per setting) "
              "| association precision / recall | matched / GT | spheres left out |",
@@ -357,7 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="fixed working scale of the detector (model px per image px); default automatic")
     size.add_argument("--fruit-px", type=positive_float,
                       help="the fruit's typical diameter in image px (sets the scale)")
-    p.add_argument("--flip-tta", action="store_true", help=FLIP_TTA_HELP)
+    p.add_argument("--flip-tta", action=argparse.BooleanOptionalAction, default=DEFAULT_FLIP_TTA,
+                   help=FLIP_TTA_HELP + f" (default {'on' if DEFAULT_FLIP_TTA else 'off'}, as localize)")
     return p
 
 

@@ -173,6 +173,23 @@ def test_detector_options_with_given_detections_are_named_as_ignored(scene_dir, 
     assert (out / "ellipsoids.json").is_file()
     assert main(_args(scene_dir, tmp_path / "out2")) == 0
     assert "ignored" not in capsys.readouterr().err
+    assert main(_args(scene_dir, tmp_path / "out3", "--no-flip-tta")) == 0
+    assert "--no-flip-tta" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, flip", [((), True), (("--flip-tta",), True), (("--no-flip-tta",), False)])
+def test_the_detector_runs_both_ways_round_unless_told_not_to(scene_dir, tmp_path, monkeypatch, extra, flip):
+    import fusion.localize
+
+    seen = {}
+
+    def fake_detector(weights, images, progress, scale, fruit_px, score_thresh, flip):
+        seen["flip"] = flip
+        return {}
+
+    monkeypatch.setattr(fusion.localize, "run_detector", fake_detector)
+    assert main(_args(scene_dir, tmp_path / "out", *extra, detections=False)) == 0
+    assert seen["flip"] is flip
 
 
 def test_no_detections_at_all_is_not_an_error(scene_dir, tmp_path, capsys):

@@ -36,13 +36,15 @@ data/soe_separated/test/annotations.json: | $(VENV)/.installed
 	$(PY) -m eval generate-soe --layout separated --out data/soe_separated --train 3000 --test 300 --seed 0 --workers 2
 
 # Every row of the SOF and SOE tables (training resumes where it stopped), the 3D table of the
-# same-budget Ellipse R-CNN and Mask R-CNN+, and the Fig. 7 regression-strategy study.
+# same-budget Ellipse R-CNN and Mask R-CNN+ (one detector pass each, as the paper), and the Fig. 7
+# regression-strategy study.
 tables: $(VENV)/.installed data/fruit/test/annotations.json data/soe/test/annotations.json \
 		data/soe_separated/test/annotations.json
 	$(PY) -m eval tables all --profile $(PROFILE) --dataset sof
 	$(PY) scripts/eval_3d.py --weights $(RUNS)/sof/ellipse_rcnn/model.safetensors \
 		--baseline-weights $(RUNS)/sof/mask_rcnn_plus/model.safetensors \
-		--scenes data/fruit/scenes3d_3view --scenes10 data/fruit/scenes3d_10view --out $(TABLES)/sof/table_3d
+		--scenes data/fruit/scenes3d_3view --scenes10 data/fruit/scenes3d_10view --out $(TABLES)/sof/table_3d \
+		--no-flip-tta
 	$(PY) -m eval regression-study all --profile $(PROFILE)
 	$(PY) -m eval tables all --profile $(PROFILE) --dataset soe
 	$(MAKE) fddb PROFILE=$(PROFILE)
